@@ -1,0 +1,196 @@
+// A replay buffer: transition storage, a sampler that picks slots, and a seeded RNG.
+#pragma once
+
+#include <cmath>
+#include <cstddef>
+#include <cstdint>
+#include <cstring>
+#include <mutex>
+#include <new>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "memory.hpp"
+#include "rng.hpp"
+#include "sampler.hpp"
+#include "transition_store.hpp"
+
+namespace pe_ddpg {
+
+// What a snapshot holds besides the constructor's arguments and the arrays.
+struct Snapshot {
+  std::size_t size = 0;
+  std::size_t cursor = 0;
+  double max_priority = 1.0;
+  Rng::State rng{};
+};
+
+// Where export_state copies the arrays: size x row_width floats, size
+// generations, and (prioritized buffers only) size priorities.
+struct SnapshotArrays {
+  float* rows;
+  std::int64_t* generations;
+  double* priorities;
+};
+
+// Uniform and prioritized buffers are this one class with another Sampler, so
+// that DDPG and PE-DDPG share the storage, the validation and the code path.
+//
+// Thread safety: every public method may be called from any thread at any
+// time. One mutex serializes them, so each call sees and leaves a consistent
+// state; the Python bindings release the GIL while a call runs, so other Python
+// threads (stepping environments, say) keep going meanwhile. The mutex is never
+// held while waiting for the GIL, which rules out deadlock between the two.
+//
+// Every method validates all of its input before changing anything, so a call
+// that throws leaves the buffer exactly as it was.
+template <class Sampler>
+class ReplayBuffer {
+ public:
+  template <class... SamplerArgs>
+  ReplayBuffer(std::size_t capacity, std::size_t obs_dim, std::size_t act_dim, std::uint64_t seed,
+               SamplerArgs... sampler_args)
+      : capacity_(check_arguments(capacity, obs_dim, act_dim, sampler_args...)),
+        sampler_(allocate([&] { return Sampler(capacity, sampler_args...); })),
+        store_(allocate([&] { return TransitionStore(capacity, obs_dim, act_dim); })),
+        rng_(seed) {}
+
+  std::size_t capacity() const { return capacity_; }
+  std::size_t obs_dim() const { return store_.obs_dim(); }
+  std::size_t act_dim() const { return store_.act_dim(); }
+  std::size_t row_width() const { return store_.width(); }
+  // Only what never changes after construction (alpha, eps) may be read
+  // through this without the lock.
+  const Sampler& sampler() const { return sampler_; }
+
+  std::size_t size() const {
+    std::lock_guard<std::mutex> lock(mutex_);
+    return store_.size();
+  }
+
+  double max_priority() const {
+    std::lock_guard<std::mutex> lock(mutex_);
+    return sampler_.max_priority();
+  }
+
+  double total_priority() const {
+    std::lock_guard<std::mutex> lock(mutex_);
+    return sampler_.tree().total();
+  }
+
+  // Stores n transitions at the cursor, as a ring; writes the slot of each into slots[0, n).
+  void extend(const TransitionFields<const float>& in, std::size_t n, std::int64_t* slots) {
+    store_.validate(in, n);
+    std::lock_guard<std::mutex> lock(mutex_);
+    store_.write(in, n, slots);
+    sampler_.on_write(slots, n);
+  }
+
+  // Draws n transitions into out, with their slots, generations and importance weights.
+  void sample(std::size_t n, double beta, const TransitionFields<float>& out, float* weights, std::int64_t* slots,
+              std::int64_t* generations) {
+    if (n == 0) throw std::invalid_argument("batch_size must be at least 1, got 0");
+    if (!(beta >= 0.0 && beta <= 1.0))
+      throw std::invalid_argument("beta must be in [0, 1], got " + number_text(beta));
+    std::lock_guard<std::mutex> lock(mutex_);
+    if (store_.size() == 0) throw std::invalid_argument("cannot sample from an empty buffer: add transitions first");
+    sampler_.sample(store_.size(), n, beta, rng_, slots, weights);
+    store_.gather(slots, n, out, generations);
+  }
+
+  // Gives slots[k] the priority derived from |priorities[k]|. With generations,
+  // entry k applies only if slots[k] still holds the transition it was sampled
+  // with (its generation is unchanged); the others are skipped as stale.
+  void update_priorities(const std::int64_t* slots, const double* priorities, const std::int64_t* generations,
+                         std::size_t n) {
+    std::lock_guard<std::mutex> lock(mutex_);
+    check_slots(slots, n);
+    for (std::size_t k = 0; k < n; ++k)
+      if (!std::isfinite(priorities[k]))
+        throw std::invalid_argument("priorities[" + std::to_string(k) + "] is " + number_text(priorities[k]) +
+                                    ": priorities must be finite");
+    const std::uint8_t* keep = nullptr;
+    if (generations) {
+      keep_.resize(n);
+      for (std::size_t k = 0; k < n; ++k)
+        keep_[k] = store_.generation(static_cast<std::size_t>(slots[k])) == generations[k];
+      keep = keep_.data();
+    }
+    sampler_.update(slots, priorities, keep, n);
+  }
+
+  // The stored priorities, (|delta| + eps)^alpha, of slots[0, n).
+  void priorities(const std::int64_t* slots, std::size_t n, double* out) const {
+    std::lock_guard<std::mutex> lock(mutex_);
+    check_slots(slots, n);
+    for (std::size_t k = 0; k < n; ++k) out[k] = sampler_.tree().leaf(static_cast<std::size_t>(slots[k]));
+  }
+
+  // Copies the whole state into `to`, which has room for expected_size
+  // transitions, and returns true; or returns false, copying nothing, when the
+  // size is no longer expected_size (another thread added meanwhile). Callers
+  // allocate outside the lock, then retry.
+  bool export_state(std::size_t expected_size, const SnapshotArrays& to, Snapshot& snapshot) const {
+    std::lock_guard<std::mutex> lock(mutex_);
+    if (store_.size() != expected_size) return false;
+    snapshot = Snapshot{store_.size(), store_.cursor(), sampler_.max_priority(), rng_.state()};
+    store_.export_to(to.rows, to.generations);
+    sampler_.export_priorities(to.priorities, snapshot.size);
+    return true;
+  }
+
+  // Replaces the whole state with a snapshot, after checking that it is one this
+  // class could have reached; changes nothing when it throws.
+  void restore(const Snapshot& snapshot, const float* rows, const std::int64_t* generations, const double* priorities) {
+    std::lock_guard<std::mutex> lock(mutex_);
+    store_.check_restore(rows, generations, snapshot.size, snapshot.cursor);
+    sampler_.check_restore(priorities, snapshot.size, snapshot.max_priority);
+    Rng candidate = rng_;
+    candidate.set_state(snapshot.rng);
+    store_.restore(rows, generations, snapshot.size, snapshot.cursor);
+    sampler_.restore(priorities, snapshot.size, snapshot.max_priority);
+    rng_ = candidate;
+  }
+
+ private:
+  template <class... SamplerArgs>
+  static std::size_t check_arguments(std::size_t capacity, std::size_t obs_dim, std::size_t act_dim,
+                                     SamplerArgs... sampler_args) {
+    if (capacity == 0) throw std::invalid_argument("capacity must be at least 1, got 0");
+    Sampler::check_arguments(sampler_args...);
+    const std::size_t bytes =
+        saturating_add(TransitionStore::bytes_for(capacity, obs_dim, act_dim), Sampler::bytes_for(capacity));
+    require_memory(bytes, "a buffer of capacity " + std::to_string(capacity) + " with observations of " +
+                              std::to_string(obs_dim) + " and actions of " + std::to_string(act_dim) + " floats");
+    return capacity;
+  }
+
+  // The memory check above can pass and the allocation still fail (another
+  // process took the memory meanwhile): report it the same way.
+  template <class Make>
+  static auto allocate(Make&& make) -> decltype(make()) {
+    try {
+      return make();
+    } catch (const std::bad_alloc&) {
+      throw OutOfMemory("allocating the buffer failed: not enough memory");
+    }
+  }
+
+  void check_slots(const std::int64_t* slots, std::size_t n) const {
+    const auto size = static_cast<std::int64_t>(store_.size());
+    for (std::size_t k = 0; k < n; ++k)
+      if (slots[k] < 0 || slots[k] >= size)
+        throw std::out_of_range("indices[" + std::to_string(k) + "] = " + std::to_string(slots[k]) +
+                                " is outside [0, " + std::to_string(size) + "), the filled part of the buffer");
+  }
+
+  mutable std::mutex mutex_;
+  std::size_t capacity_;
+  Sampler sampler_;
+  TransitionStore store_;
+  Rng rng_;
+  std::vector<std::uint8_t> keep_;  // scratch for update_priorities
+};
+
+}  // namespace pe_ddpg

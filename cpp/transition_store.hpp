@@ -1,0 +1,202 @@
+// Fixed-capacity ring storage for transitions (obs, act, reward, next_obs, terminated).
+#pragma once
+
+#include <cmath>
+#include <cstddef>
+#include <cstdint>
+#include <cstring>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "format.hpp"
+#include "memory.hpp"
+#include "prefetch.hpp"
+
+
+namespace pe_ddpg {
+
+// Pointers to n transitions laid out field by field, each field row-major:
+// obs is n x obs_dim, act n x act_dim, reward and terminated n values.
+template <class Float>
+struct TransitionFields {
+  Float* obs;
+  Float* act;
+  Float* reward;
+  Float* next_obs;
+  Float* terminated;
+};
+
+// One table with a row per slot: obs | act | reward | next_obs | terminated,
+// as float32, then the slot's generation, an int64 kept in the last two words.
+// A row per transition rather than an array per field because sampling gathers
+// rows at random: on small tasks (Pendulum: 11 words, 44 bytes) a sampled
+// transition is about one cache line instead of six. The generation counts the
+// writes to the slot, so that a priority computed for what a slot held can be
+// recognised as stale once the slot is overwritten; it lives in the row because
+// sampling reads it with the transition.
+class TransitionStore {
+ public:
+  TransitionStore(std::size_t capacity, std::size_t obs_dim, std::size_t act_dim)
+      : capacity_(capacity),
+        obs_dim_(obs_dim),
+        act_dim_(act_dim),
+        width_(width_for(obs_dim, act_dim)),
+        stride_(width_ + kGenerationWords),
+        rows_(capacity * stride_, 0.0f) {
+    if (capacity == 0) throw std::invalid_argument("capacity must be at least 1");
+  }
+
+  // Floats of one transition: obs, act, reward, next_obs, terminated.
+  static std::size_t width_for(std::size_t obs_dim, std::size_t act_dim) { return 2 * obs_dim + act_dim + 2; }
+  static std::size_t bytes_for(std::size_t capacity, std::size_t obs_dim, std::size_t act_dim) {
+    const std::size_t stride = saturating_add(saturating_add(saturating_multiply(2, obs_dim), act_dim), 2 + kGenerationWords);
+    return saturating_multiply(capacity, saturating_multiply(stride, sizeof(float)));
+  }
+
+  std::size_t capacity() const { return capacity_; }
+  std::size_t size() const { return size_; }
+  std::size_t cursor() const { return cursor_; }
+  std::size_t obs_dim() const { return obs_dim_; }
+  std::size_t act_dim() const { return act_dim_; }
+  std::size_t width() const { return width_; }
+
+  std::int64_t generation(std::size_t slot) const {
+    std::int64_t generation;
+    std::memcpy(&generation, &rows_[slot * stride_ + width_], sizeof generation);
+    return generation;
+  }
+
+  // Throws std::invalid_argument, naming the field and the row, unless every
+  // value is finite and every terminated flag is exactly 0 or 1.
+  void validate(const TransitionFields<const float>& in, std::size_t n) const {
+    check_finite("obs", in.obs, n, obs_dim_);
+    check_finite("act", in.act, n, act_dim_);
+    check_finite("reward", in.reward, n, 1);
+    check_finite("next_obs", in.next_obs, n, obs_dim_);
+    for (std::size_t i = 0; i < n; ++i) {
+      if (in.terminated[i] != 0.0f && in.terminated[i] != 1.0f)
+        throw std::invalid_argument("terminated: row " + std::to_string(i) + " is " +
+                                    number_text(in.terminated[i]) + ", expected 0 or 1 (or a bool)");
+    }
+  }
+
+  // Writes n validated transitions at the cursor, wrapping as a ring, and puts
+  // the slot of each into slots[0, n). With n > capacity only the last capacity
+  // rows survive, exactly as if they had been written one by one; the
+  // generations count every write, including the superseded ones.
+  void write(const TransitionFields<const float>& in, std::size_t n, std::int64_t* slots) {
+    const std::size_t skipped = n > capacity_ ? n - capacity_ : 0;
+    for (std::size_t i = 0; i < n; ++i) {
+      const std::size_t slot = (cursor_ + i) % capacity_;
+      slots[i] = static_cast<std::int64_t>(slot);
+      set_generation(slot, generation(slot) + 1);
+      if (i < skipped) continue;
+      float* row = &rows_[slot * stride_];
+      copy(in.obs + i * obs_dim_, obs_dim_, row);
+      copy(in.act + i * act_dim_, act_dim_, row + obs_dim_);
+      row[obs_dim_ + act_dim_] = in.reward[i];
+      copy(in.next_obs + i * obs_dim_, obs_dim_, row + obs_dim_ + act_dim_ + 1);
+      row[width_ - 1] = in.terminated[i];
+    }
+    cursor_ = (cursor_ + n) % capacity_;
+    size_ = size_ + n < capacity_ ? size_ + n : capacity_;
+  }
+
+  // Copies the transitions at slots[0, n) (each < size) into out, and their
+  // generations into generations_out.
+  void gather(const std::int64_t* slots, std::size_t n, const TransitionFields<float>& out,
+              std::int64_t* generations_out) const {
+    // The rows are random lines of a table that may be far larger than the
+    // cache: asking for all of them first overlaps the misses.
+    for (std::size_t k = 0; k < n; ++k) PE_DDPG_PREFETCH(&rows_[static_cast<std::size_t>(slots[k]) * stride_]);
+    for (std::size_t k = 0; k < n; ++k) {
+      const std::size_t slot = static_cast<std::size_t>(slots[k]);
+      const float* row = &rows_[slot * stride_];
+      copy(row, obs_dim_, out.obs + k * obs_dim_);
+      copy(row + obs_dim_, act_dim_, out.act + k * act_dim_);
+      out.reward[k] = row[obs_dim_ + act_dim_];
+      copy(row + obs_dim_ + act_dim_ + 1, obs_dim_, out.next_obs + k * obs_dim_);
+      out.terminated[k] = row[width_ - 1];
+      generations_out[k] = generation(slot);
+    }
+  }
+
+  // Copies slots [0, size) out: size x width floats and size generations.
+  void export_to(float* rows, std::int64_t* generations) const {
+    for (std::size_t slot = 0; slot < size_; ++slot) {
+      std::memcpy(rows + slot * width_, &rows_[slot * stride_], width_ * sizeof(float));
+      generations[slot] = generation(slot);
+    }
+  }
+
+  // A snapshot for load, laid out as export_to writes it. check_restore
+  // throws, naming what is wrong, unless restore would give a state that this
+  // class could have reached.
+  void check_restore(const float* rows, const std::int64_t* generations, std::size_t size, std::size_t cursor) const {
+    if (size > capacity_)
+      throw std::invalid_argument("size " + std::to_string(size) + " exceeds capacity " + std::to_string(capacity_));
+    if (cursor >= capacity_ || (size < capacity_ && cursor != size))
+      throw std::invalid_argument("cursor " + std::to_string(cursor) + " is inconsistent with size " +
+                                  std::to_string(size) + " and capacity " + std::to_string(capacity_));
+    for (std::size_t slot = 0; slot < size; ++slot) {
+      const float* row = rows + slot * width_;
+      for (std::size_t j = 0; j + 1 < width_; ++j)
+        if (!std::isfinite(row[j]))
+          throw std::invalid_argument("stored transition " + std::to_string(slot) + " holds a non-finite value");
+      if (row[width_ - 1] != 0.0f && row[width_ - 1] != 1.0f)
+        throw std::invalid_argument("stored transition " + std::to_string(slot) +
+                                    " has a terminated flag that is not 0 or 1");
+      if (generations[slot] < 1)
+        throw std::invalid_argument("stored transition " + std::to_string(slot) + " has generation " +
+                                    std::to_string(generations[slot]) + ", expected at least 1");
+    }
+  }
+
+  void restore(const float* rows, const std::int64_t* generations, std::size_t size, std::size_t cursor) {
+    std::fill(rows_.begin(), rows_.end(), 0.0f);
+    for (std::size_t slot = 0; slot < size; ++slot) {
+      std::memcpy(&rows_[slot * stride_], rows + slot * width_, width_ * sizeof(float));
+      set_generation(slot, generations[slot]);
+    }
+    size_ = size;
+    cursor_ = cursor;
+  }
+
+ private:
+  // The int64 generation takes the space of two floats at the end of a row.
+  static constexpr std::size_t kGenerationWords = sizeof(std::int64_t) / sizeof(float);
+
+  void set_generation(std::size_t slot, std::int64_t generation) {
+    std::memcpy(&rows_[slot * stride_ + width_], &generation, sizeof generation);
+  }
+
+  // Fields are a handful of floats on most tasks, where a call to memcpy costs
+  // more than the copy; long fields go to memcpy.
+  static void copy(const float* from, std::size_t n, float* to) {
+    if (n > 16) {
+      std::memcpy(to, from, n * sizeof(float));
+      return;
+    }
+    for (std::size_t j = 0; j < n; ++j) to[j] = from[j];
+  }
+
+  static void check_finite(const char* field, const float* values, std::size_t rows, std::size_t width) {
+    for (std::size_t i = 0; i < rows * width; ++i) {
+      if (!std::isfinite(values[i]))
+        throw std::invalid_argument(std::string(field) + ": row " + std::to_string(i / width) +
+                                    " holds NaN or inf (or a value beyond float32's range)");
+    }
+  }
+
+  std::size_t capacity_;
+  std::size_t obs_dim_;
+  std::size_t act_dim_;
+  std::size_t width_;
+  std::size_t stride_;
+  std::size_t size_ = 0;
+  std::size_t cursor_ = 0;
+  LargeArray<float> rows_;
+};
+
+}  // namespace pe_ddpg

@@ -1,0 +1,83 @@
+"""Type stubs for the C++ replay engine (pe_ddpg._core)."""
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+_Shape = int | Sequence[int]
+_Floats = float | npt.ArrayLike
+_Ints = int | npt.ArrayLike
+
+class Batch:
+    """A sampled batch: fresh arrays, the leading dimension is the batch size."""
+
+    @property
+    def obs(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def act(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def reward(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def next_obs(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def terminated(self) -> npt.NDArray[np.float32]:
+        """1.0 where the episode terminated (no bootstrap), 0.0 elsewhere."""
+    @property
+    def weights(self) -> npt.NDArray[np.float32]:
+        """Importance-sampling weights, each in (0, 1]; all 1.0 for a uniform buffer."""
+    @property
+    def indices(self) -> npt.NDArray[np.int64]: ...
+    @property
+    def generations(self) -> npt.NDArray[np.int64]:
+        """How many times each sampled slot had been written when it was sampled."""
+    def __len__(self) -> int: ...
+
+class _Buffer:
+    def add(self, obs: _Floats, act: _Floats, reward: float, next_obs: _Floats, terminated: bool | float) -> int:
+        """Store one transition; returns its slot."""
+    def extend(
+        self, obs: _Floats, act: _Floats, reward: _Floats, next_obs: _Floats, terminated: _Floats
+    ) -> npt.NDArray[np.int64]:
+        """Store a batch of transitions (leading dimension); returns their slots."""
+    def sample(self, batch_size: int, beta: float = 0.4) -> Batch:
+        """Draw batch_size transitions, with replacement."""
+    def update_priorities(self, indices: _Ints, priorities: _Floats, generations: _Ints | None = None) -> None:
+        """Set the priorities of sampled slots from signed TD errors (their absolute value is used)."""
+    def __len__(self) -> int: ...
+    @property
+    def capacity(self) -> int: ...
+    @property
+    def obs_shape(self) -> tuple[int, ...]: ...
+    @property
+    def act_shape(self) -> tuple[int, ...]: ...
+    def _export_state(self) -> dict[str, Any]: ...
+    def _restore_state(self, state: dict[str, Any]) -> None: ...
+
+class PrioritizedReplayBuffer(_Buffer):
+    def __init__(
+        self,
+        capacity: int,
+        obs_shape: _Shape,
+        act_shape: _Shape,
+        *,
+        alpha: float = 0.6,
+        eps: float = 1e-6,
+        seed: int | None = None,
+    ) -> None: ...
+    @property
+    def alpha(self) -> float: ...
+    @property
+    def eps(self) -> float: ...
+    @property
+    def max_priority(self) -> float:
+        """The largest |delta| passed to update_priorities so far, at least 1."""
+    @property
+    def total_priority(self) -> float:
+        """The root of the sum tree: the sum of every stored priority."""
+    def priorities(self, indices: _Ints | None = None) -> npt.NDArray[np.float64]:
+        """The stored priorities (|delta| + eps) ** alpha of indices (default: every filled slot)."""
+
+class ReplayBuffer(_Buffer):
+    def __init__(self, capacity: int, obs_shape: _Shape, act_shape: _Shape, *, seed: int | None = None) -> None: ...

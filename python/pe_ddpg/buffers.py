@@ -1,0 +1,207 @@
+"""Replay buffers: uniform (for DDPG) and proportional prioritized (for PE-DDPG).
+
+Both are the C++ engine of :mod:`pe_ddpg._core` with the same methods; this
+module adds saving, loading and pickling, which need no speed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import zlib
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, BinaryIO, TypeVar
+
+import numpy as np
+
+from . import _core
+from ._files import atomic_write
+
+__all__ = ["Batch", "BufferFileError", "PrioritizedReplayBuffer", "ReplayBuffer"]
+
+Batch = _core.Batch
+
+MAGIC = b"PEDDPGRB"
+FORMAT_VERSION = 1
+_PREAMBLE = struct.Struct("<8sII")  # magic, format version, header length
+_CHECKSUM = struct.Struct("<I")  # CRC-32 of every byte before it
+_ARRAYS = ("rows", "generations", "priorities")
+# Every array starts at a multiple of this, so that loading can use the bytes in place.
+_ALIGNMENT = 64
+_SCALARS = ("size", "cursor", "max_priority", "rng_state")
+
+_Buffer = TypeVar("_Buffer", bound="_Persistence")
+
+
+class BufferFileError(ValueError):
+    """A buffer file that is truncated, corrupt, or holds another kind of buffer."""
+
+
+class _Persistence:
+    """Saving, loading and pickling, shared by both buffers through the engine's state."""
+
+    _KIND: str
+
+    def _arguments(self) -> dict[str, Any]:
+        """The constructor's arguments, but the seed (the RNG state is restored instead)."""
+        raise NotImplementedError
+
+    if TYPE_CHECKING:  # provided by the engine classes this is mixed into
+
+        def _export_state(self) -> dict[str, Any]: ...
+        def _restore_state(self, state: dict[str, Any]) -> None: ...
+        def __len__(self) -> int: ...
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the whole buffer to ``path``, atomically.
+
+        The file holds everything needed to continue identically: transitions,
+        cursor, size, priorities, max priority, generations and the RNG state.
+        Its format is documented in docs/buffer-format.md; it is not pickle, so
+        loading it never runs code.
+        """
+        state = self._export_state()
+        arrays = [(name, _little_endian(state.pop(name))) for name in _ARRAYS if name in state]
+        header = {
+            "kind": self._KIND,
+            "arguments": self._arguments(),
+            "state": state,
+            "arrays": [{"name": name, "dtype": a.dtype.str, "shape": list(a.shape)} for name, a in arrays],
+        }
+        encoded = json.dumps(header).encode()
+        encoded += b" " * _padding(_PREAMBLE.size + len(encoded))
+        chunks: list[bytes | memoryview] = [_PREAMBLE.pack(MAGIC, FORMAT_VERSION, len(encoded)), encoded]
+        for _, array in arrays:
+            chunks += [memoryview(array).cast("B"), bytes(_padding(array.nbytes))]
+
+        def write(handle: BinaryIO) -> None:
+            checksum = 0
+            for chunk in chunks:
+                handle.write(chunk)
+                checksum = zlib.crc32(chunk, checksum)
+            handle.write(_CHECKSUM.pack(checksum))
+
+        atomic_write(path, write)
+
+    @classmethod
+    def load(cls: type[_Buffer], path: str | os.PathLike[str]) -> _Buffer:
+        """Read a buffer written by :meth:`save`.
+
+        Raises BufferFileError when the file is truncated or corrupt (its
+        checksum does not match), holds another kind of buffer, or describes a
+        state the engine could not have reached.
+        """
+        data = Path(path).read_bytes()
+        try:
+            header, arrays = _parse(data)
+            if header["kind"] != cls._KIND:
+                raise BufferFileError(f"holds a {header['kind']}, not a {cls._KIND}")
+            return _rebuild(cls, header["arguments"], {**header["state"], **arrays})
+        except BufferFileError as error:
+            raise BufferFileError(f"{path}: {error}") from None
+        except (ValueError, TypeError, KeyError) as error:
+            raise BufferFileError(f"{path}: not a valid buffer file ({error})") from None
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (_rebuild, (type(self), self._arguments(), self._export_state()))
+
+    def __repr__(self) -> str:
+        arguments = ", ".join(f"{key}={value!r}" for key, value in self._arguments().items())
+        return f"{type(self).__name__}({arguments}, len={len(self)})"  # type: ignore[arg-type]
+
+
+class PrioritizedReplayBuffer(_Persistence, _core.PrioritizedReplayBuffer):
+    """Proportional prioritized replay (Schaul et al., 2016) with importance weights.
+
+    ``PrioritizedReplayBuffer(capacity, obs_shape, act_shape, *, alpha=0.6, eps=1e-6, seed=None)``
+
+    Transition i is sampled with probability ``P(i) = p_i / sum_k p_k`` where
+    ``p_i = (|delta_i| + eps) ** alpha``; a new transition gets the priority of
+    the largest ``|delta|`` seen so far (at least 1). A batch of B is stratified:
+    ``[0, total)`` is cut into B equal ranges and one transition drawn from each.
+    Its importance weights are ``w_i = (N P(i)) ** -beta / max_j w_j`` with the
+    maximum over the whole buffer, so every weight is at most 1 and beta = 0
+    gives exactly 1.
+
+    Arrays come back as fresh float32 numpy arrays (``terminated`` as 0.0/1.0
+    float32, ``indices`` and ``generations`` as int64). Pass ``batch.generations``
+    back to :meth:`update_priorities` so that slots overwritten since the batch
+    was sampled keep their new priority. All methods are thread-safe; the heavy
+    ones release the GIL.
+    """
+
+    _KIND = "PrioritizedReplayBuffer"
+
+    def _arguments(self) -> dict[str, Any]:
+        return {"capacity": self.capacity, "obs_shape": self.obs_shape, "act_shape": self.act_shape,
+                "alpha": self.alpha, "eps": self.eps}
+
+
+class ReplayBuffer(_Persistence, _core.ReplayBuffer):
+    """Uniform replay, as in DDPG, with the same methods as PrioritizedReplayBuffer.
+
+    ``ReplayBuffer(capacity, obs_shape, act_shape, *, seed=None)``
+
+    Batches are drawn uniformly with replacement, their weights are all 1.0, and
+    :meth:`update_priorities` checks its arguments like the prioritized buffer
+    does and then ignores them: DDPG and PE-DDPG run the same training loop.
+    """
+
+    _KIND = "ReplayBuffer"
+
+    def _arguments(self) -> dict[str, Any]:
+        return {"capacity": self.capacity, "obs_shape": self.obs_shape, "act_shape": self.act_shape}
+
+
+def _rebuild(cls: type[_Buffer], arguments: dict[str, Any], state: dict[str, Any]) -> _Buffer:
+    arguments = {**arguments, "obs_shape": tuple(arguments["obs_shape"]),
+                 "act_shape": tuple(arguments["act_shape"])}
+    buffer = cls(**arguments, seed=0)
+    buffer._restore_state({**state, "rng_state": tuple(state["rng_state"])})
+    return buffer
+
+
+def _padding(length: int) -> int:
+    """Bytes that bring ``length`` to the next multiple of the array alignment."""
+    return -length % _ALIGNMENT
+
+
+def _little_endian(array: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
+
+
+def _parse(data: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Split a buffer file into its header and its arrays, checking every length and the checksum."""
+    if len(data) < _PREAMBLE.size + _CHECKSUM.size:
+        raise BufferFileError(f"truncated: {len(data)} bytes is shorter than any buffer file")
+    magic, version, header_length = _PREAMBLE.unpack_from(data)
+    if magic != MAGIC:
+        raise BufferFileError("not a pe_ddpg buffer file (wrong magic bytes)")
+    if version != FORMAT_VERSION:
+        raise BufferFileError(f"format version {version}; this pe_ddpg reads version {FORMAT_VERSION}")
+    body_end = len(data) - _CHECKSUM.size
+    (stored_checksum,) = _CHECKSUM.unpack_from(data, body_end)
+    if zlib.crc32(memoryview(data)[:body_end]) != stored_checksum:
+        raise BufferFileError("corrupt or truncated: the checksum does not match the content")
+    offset = _PREAMBLE.size + header_length
+    if offset > body_end:
+        raise BufferFileError("truncated inside the header")
+    header = json.loads(data[_PREAMBLE.size:offset])
+    arrays: dict[str, np.ndarray] = {}
+    for spec in header["arrays"]:
+        if spec["name"] not in _ARRAYS:
+            raise BufferFileError(f"unknown array {spec['name']!r}")
+        dtype = np.dtype(spec["dtype"])
+        shape = tuple(int(n) for n in spec["shape"])
+        nbytes = dtype.itemsize * int(np.prod(shape, dtype=np.int64))
+        if offset % _ALIGNMENT or offset + nbytes > body_end:
+            raise BufferFileError(f"truncated inside the array {spec['name']!r}")
+        raw = np.frombuffer(data, dtype=dtype, count=nbytes // dtype.itemsize, offset=offset).reshape(shape)
+        arrays[spec["name"]] = raw if dtype.isnative else raw.astype(dtype.newbyteorder("="))
+        offset += nbytes + _padding(nbytes)
+    if offset != body_end:
+        raise BufferFileError(f"{body_end - offset} unexpected bytes after the arrays")
+    if set(header["state"]) != set(_SCALARS):
+        raise BufferFileError(f"header state has fields {sorted(header['state'])}, expected {sorted(_SCALARS)}")
+    return header, arrays
