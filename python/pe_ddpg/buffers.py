@@ -18,7 +18,7 @@ import numpy as np
 from . import _core
 from ._files import atomic_write
 
-__all__ = ["Batch", "BufferFileError", "PrioritizedReplayBuffer", "ReplayBuffer"]
+__all__ = ["Batch", "BufferFileError", "PrioritizedReplayBuffer", "ReplayBuffer", "load_buffer"]
 
 Batch = _core.Batch
 
@@ -92,16 +92,7 @@ class _Persistence:
         checksum does not match), holds another kind of buffer, or describes a
         state the engine could not have reached.
         """
-        data = Path(path).read_bytes()
-        try:
-            header, arrays = _parse(data)
-            if header["kind"] != cls._KIND:
-                raise BufferFileError(f"holds a {header['kind']}, not a {cls._KIND}")
-            return _rebuild(cls, header["arguments"], {**header["state"], **arrays})
-        except BufferFileError as error:
-            raise BufferFileError(f"{path}: {error}") from None
-        except (ValueError, TypeError, KeyError) as error:
-            raise BufferFileError(f"{path}: not a valid buffer file ({error})") from None
+        return _load(path, cls)
 
     def __reduce__(self) -> tuple[Any, ...]:
         return (_rebuild, (type(self), self._arguments(), self._export_state()))
@@ -152,6 +143,28 @@ class ReplayBuffer(_Persistence, _core.ReplayBuffer):
 
     def _arguments(self) -> dict[str, Any]:
         return {"capacity": self.capacity, "obs_shape": self.obs_shape, "act_shape": self.act_shape}
+
+
+def load_buffer(path: str | os.PathLike[str]) -> PrioritizedReplayBuffer | ReplayBuffer:
+    """Read a buffer file written by either buffer's save(), whichever kind it holds."""
+    return _load(path, None)
+
+
+def _load(path: str | os.PathLike[str], expected: type[Any] | None) -> Any:
+    data = Path(path).read_bytes()
+    try:
+        header, arrays = _parse(data)
+        kinds = {cls._KIND: cls for cls in (PrioritizedReplayBuffer, ReplayBuffer)}
+        kind = header["kind"]
+        if kind not in kinds:
+            raise BufferFileError(f"unknown buffer kind {kind!r}")
+        if expected is not None and expected._KIND != kind:
+            raise BufferFileError(f"holds a {kind}, not a {expected._KIND}")
+        return _rebuild(expected or kinds[kind], header["arguments"], {**header["state"], **arrays})
+    except BufferFileError as error:
+        raise BufferFileError(f"{path}: {error}") from None
+    except (ValueError, TypeError, KeyError) as error:
+        raise BufferFileError(f"{path}: not a valid buffer file ({error})") from None
 
 
 def _rebuild(cls: type[_Buffer], arguments: dict[str, Any], state: dict[str, Any]) -> _Buffer:

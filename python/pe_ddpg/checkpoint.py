@@ -1,0 +1,169 @@
+"""Checkpoints: everything a run needs to continue as if it had never stopped.
+
+A checkpoint is a folder ``checkpoints/episode-NNNNNN`` of the run folder:
+
+- ``agent.pt``: networks, targets and both optimizers, plus torch's RNG state,
+  as tensors in containers (read back with ``torch.load(weights_only=True)``,
+  which refuses anything else, so loading never runs code from the file);
+- ``buffer.bin``: the replay buffer in its own format (docs/buffer-format.md);
+- ``state.json``: the config, the step and episode counters, the numpy RNG
+  states (environment, exploration noise, random actions) and the size and
+  SHA-256 of the two other files.
+
+It is written under a temporary name and renamed when complete, so a crash
+while writing leaves the previous checkpoints as they were; a file that was
+truncated or altered afterwards fails its checksum and is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import re
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ._files import atomic_write
+from .buffers import BufferFileError, PrioritizedReplayBuffer, ReplayBuffer, load_buffer
+from .config import Config
+
+__all__ = ["Checkpoint", "CheckpointError", "latest_checkpoint", "read_agent_state", "read_checkpoint",
+           "write_checkpoint"]
+
+FORMAT_VERSION = 1
+_NAME = re.compile(r"^episode-(\d{6,})$")
+_TEMPORARY_PREFIX = ".partial-"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is incomplete, corrupt, or of another kind of run."""
+
+
+@dataclass
+class Checkpoint:
+    """A checkpoint read back; see the module docstring for what each part is."""
+
+    path: Path
+    config: Config
+    episodes_done: int
+    total_steps: int
+    agent_state: dict[str, Any]
+    torch_rng: torch.Tensor
+    rng_states: dict[str, Any]
+    buffer: PrioritizedReplayBuffer | ReplayBuffer
+
+
+def write_checkpoint(folder: Path, *, config: Config, episodes_done: int, total_steps: int,
+                     agent_state: dict[str, Any], buffer: PrioritizedReplayBuffer | ReplayBuffer,
+                     rng_states: dict[str, Any], keep: int) -> Path:
+    """Write a checkpoint into ``folder`` and keep only the newest ``keep``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    final = folder / f"episode-{episodes_done:06d}"
+    partial = Path(tempfile.mkdtemp(prefix=f"{_TEMPORARY_PREFIX}{final.name}-", dir=folder))
+    try:
+        payload = io.BytesIO()
+        torch.save({"agent": agent_state, "torch_rng": torch.get_rng_state()}, payload)
+        atomic_write(partial / "agent.pt", lambda handle: handle.write(payload.getbuffer()))
+        buffer.save(partial / "buffer.bin")
+        manifest = {
+            "format": FORMAT_VERSION,
+            "config": config.to_dict(),
+            "episodes_done": episodes_done,
+            "total_steps": total_steps,
+            "rng_states": rng_states,
+            "files": {name: _describe(partial / name) for name in ("agent.pt", "buffer.bin")},
+        }
+        atomic_write(partial / "state.json", lambda handle: handle.write(json.dumps(manifest, indent=1).encode()))
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(partial, final)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+    _prune(folder, keep)
+    return final
+
+
+def latest_checkpoint(folder: Path) -> Path | None:
+    """The newest complete checkpoint in ``folder``, or None."""
+    if not folder.is_dir():
+        return None
+    complete = [path for path in folder.iterdir() if _NAME.match(path.name) and (path / "state.json").is_file()]
+    return max(complete, key=lambda path: int(_NAME.match(path.name).group(1)), default=None)  # type: ignore[union-attr]
+
+
+def read_checkpoint(path: Path) -> Checkpoint:
+    """Read and verify a checkpoint folder; CheckpointError says what is wrong with a bad one."""
+    manifest = _verified_manifest(path, ("agent.pt", "buffer.bin"))
+    tensors = _read_tensors(path / "agent.pt")
+    try:
+        buffer = load_buffer(path / "buffer.bin")
+    except BufferFileError as error:
+        raise CheckpointError(str(error)) from None
+    return Checkpoint(path=path, config=Config.from_dict(manifest["config"]),
+                      episodes_done=int(manifest["episodes_done"]), total_steps=int(manifest["total_steps"]),
+                      agent_state=tensors["agent"], torch_rng=tensors["torch_rng"],
+                      rng_states=manifest["rng_states"], buffer=buffer)
+
+
+def read_agent_state(path: Path) -> tuple[Config, dict[str, Any]]:
+    """The config and agent state of a checkpoint (or of a run folder's newest), without the buffer."""
+    if not (path / "state.json").is_file():
+        newest = latest_checkpoint(path / "checkpoints")
+        if newest is None:
+            raise CheckpointError(f"{path} is neither a checkpoint nor a run folder with checkpoints")
+        path = newest
+    manifest = _verified_manifest(path, ("agent.pt",))
+    return Config.from_dict(manifest["config"]), _read_tensors(path / "agent.pt")["agent"]
+
+
+def _verified_manifest(path: Path, names: tuple[str, ...]) -> dict[str, Any]:
+    """state.json, after checking that the named files have the recorded sizes and checksums."""
+    try:
+        manifest: dict[str, Any] = json.loads((path / "state.json").read_text())
+    except (OSError, ValueError) as error:
+        raise CheckpointError(f"{path}: cannot read state.json ({error})") from None
+    if manifest.get("format") != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format {manifest.get('format')!r}, expected {FORMAT_VERSION}")
+    for name in names:
+        expected = manifest["files"][name]
+        if not (path / name).is_file():
+            raise CheckpointError(f"{path}: {name} is missing")
+        found = _describe(path / name)
+        if found != expected:
+            raise CheckpointError(f"{path}: {name} is truncated or corrupt ({found['bytes']} bytes, "
+                                  f"checksum {'matches' if found['sha256'] == expected['sha256'] else 'differs'}; "
+                                  f"expected {expected['bytes']} bytes)")
+    return manifest
+
+
+def _read_tensors(path: Path) -> dict[str, Any]:
+    try:
+        tensors: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:
+        raise CheckpointError(f"{path}: cannot be read ({type(error).__name__}: {error})") from None
+    return tensors
+
+
+def _describe(path: Path) -> dict[str, Any]:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return {"bytes": path.stat().st_size, "sha256": digest.hexdigest()}
+
+
+def _prune(folder: Path, keep: int) -> None:
+    """Delete all but the newest ``keep`` checkpoints, and leftovers of interrupted writes."""
+    checkpoints = sorted((p for p in folder.iterdir() if _NAME.match(p.name)),
+                         key=lambda p: int(_NAME.match(p.name).group(1)))  # type: ignore[union-attr]
+    for old in checkpoints[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    for leftover in folder.glob(f"{_TEMPORARY_PREFIX}*"):
+        shutil.rmtree(leftover, ignore_errors=True)

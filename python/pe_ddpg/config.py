@@ -1,0 +1,262 @@
+"""The settings of a training run: one dataclass, the single source of defaults.
+
+Its defaults are the ``default`` preset, tuned to learn Pendulum-v1 fast. The
+``thesis`` preset changes what the thesis fixes (chapter 5.2 and
+../shared/thesis/reference.json) and takes the rest from the papers it builds
+on; :data:`PRESETS` lists every change with its source.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import inspect
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal, get_args
+
+__all__ = ["PRESETS", "Config", "ConfigError", "preset"]
+
+Algorithm = Literal["ddpg", "pe-ddpg"]
+NoiseKind = Literal["ou", "gaussian"]
+
+
+class ConfigError(ValueError):
+    """A setting that cannot work, with the reason."""
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything a training run depends on; the defaults are the ``default`` preset."""
+
+    algo: Algorithm = "pe-ddpg"
+    """``pe-ddpg``: prioritized replay with importance weights (Algorithm 1 of the thesis); ``ddpg``: uniform replay."""
+
+    env_id: str = "Pendulum-v1"
+    """A gymnasium environment id; it needs Box observations and a bounded Box action space."""
+
+    seed: int = 0
+    """Seeds torch, the environment, the exploration noise and the replay buffer: one seed, one run."""
+
+    episodes: int = 100
+    """Training episodes."""
+
+    max_episode_steps: int | None = None
+    """Steps after which an episode is truncated; None keeps the environment's own limit (200 on Pendulum)."""
+
+    hidden_sizes: tuple[int, int] = (400, 300)
+    """Units of the two hidden layers of actor and critic (Lillicrap et al., 2016); the action enters the critic at the second."""
+
+    actor_lr: float = 1e-3
+    """Adam learning rate of the actor."""
+
+    critic_lr: float = 1e-3
+    """Adam learning rate of the critic."""
+
+    critic_weight_decay: float = 0.0
+    """L2 weight decay of the critic (Adam's weight_decay)."""
+
+    gamma: float = 0.99
+    """Discount factor."""
+
+    tau: float = 5e-3
+    """Soft target update: target <- tau * online + (1 - tau) * target, after every update."""
+
+    batch_size: int = 256
+    """Minibatch size N."""
+
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity Z."""
+
+    replay_period: int = 1
+    """K of Algorithm 1: one minibatch update every K environment steps."""
+
+    random_steps: int = 1000
+    """Steps at the start of the run that take uniformly random actions instead of the policy's."""
+
+    learning_starts: int = 1000
+    """Step at which updates begin (it must leave at least one transition in the buffer)."""
+
+    alpha: float = 0.6
+    """Prioritization exponent: P(i) is proportional to (|delta_i| + eps) ** alpha; 0 is uniform (Schaul et al., 2016)."""
+
+    beta_start: float = 0.4
+    """Importance-sampling exponent at the start; annealed linearly to 1 at the last step (Schaul et al., 2016)."""
+
+    priority_eps: float = 1e-6
+    """Added to |delta| so that no transition's priority is zero."""
+
+    noise: NoiseKind = "gaussian"
+    """Exploration noise added to the policy's action: ``gaussian`` (independent per step) or ``ou`` (Ornstein-Uhlenbeck)."""
+
+    noise_sigma: float = 0.1
+    """Noise scale, in units of half the action range (actions are rescaled to [-1, 1])."""
+
+    noise_theta: float = 0.15
+    """Mean reversion of the Ornstein-Uhlenbeck noise, per step."""
+
+    torch_threads: int = 1
+    """Threads torch may use; 1 is fastest for these small networks and keeps runs bit-reproducible."""
+
+    checkpoint_every: int = 10
+    """Episodes between checkpoints (a checkpoint is also written when the run ends or is stopped)."""
+
+    keep_checkpoints: int = 2
+    """Checkpoints kept in the run folder; older ones are deleted."""
+
+    tensorboard: bool = False
+    """Also write TensorBoard scalars (needs the ``tensorboard`` package)."""
+
+    def __post_init__(self) -> None:
+        _check_choice("algo", self.algo, Algorithm)
+        _check_choice("noise", self.noise, NoiseKind)
+        for name in ("episodes", "batch_size", "buffer_size", "replay_period", "torch_threads",
+                     "checkpoint_every", "keep_checkpoints"):
+            _check_positive(name, getattr(self, name))
+        if self.max_episode_steps is not None:
+            _check_positive("max_episode_steps", self.max_episode_steps)
+        if len(self.hidden_sizes) != 2:
+            raise ConfigError(f"hidden_sizes needs two layer sizes, got {self.hidden_sizes!r}")
+        for size in self.hidden_sizes:
+            _check_positive("hidden_sizes", size)
+        for name in ("actor_lr", "critic_lr"):
+            _check_positive(name, getattr(self, name))
+        for name, low, high in (("gamma", 0.0, 1.0), ("tau", 0.0, 1.0), ("beta_start", 0.0, 1.0)):
+            value = getattr(self, name)
+            if not low <= value <= high:
+                raise ConfigError(f"{name} must be in [{low}, {high}], got {value!r}")
+        if self.tau == 0.0:
+            raise ConfigError("tau must be positive: with tau = 0 the targets never learn")
+        for name in ("critic_weight_decay", "alpha", "priority_eps", "noise_sigma", "noise_theta"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+        if self.random_steps < 0 or self.learning_starts < 0:
+            raise ConfigError("random_steps and learning_starts must be >= 0")
+        if self.batch_size > self.buffer_size:
+            raise ConfigError(f"batch_size ({self.batch_size}) is larger than buffer_size ({self.buffer_size})")
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+
+    @property
+    def prioritized(self) -> bool:
+        return self.algo == "pe-ddpg"
+
+    def replace(self, **changes: Any) -> Config:
+        """A copy with some settings changed (validated like the original)."""
+        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
+        if unknown:
+            raise ConfigError(f"unknown setting(s): {', '.join(unknown)}")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> Config:
+        """The inverse of to_dict (JSON turns tuples into lists; this turns them back)."""
+        values = dict(values)
+        if "hidden_sizes" in values:
+            values["hidden_sizes"] = tuple(values["hidden_sizes"])
+        return cls().replace(**values)
+
+    @classmethod
+    def field_docs(cls) -> dict[str, str]:
+        """Each setting's docstring, read from this file's source."""
+        return _field_docs(cls)
+
+    @classmethod
+    def parse_setting(cls, assignment: str) -> tuple[str, Any]:
+        """Parse ``key=value`` (as given to ``--set``) into the setting's own type."""
+        key, separator, text = assignment.partition("=")
+        key = key.strip().replace("-", "_")
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        if not separator or key not in fields:
+            raise ConfigError(f"--set expects key=value with a known key, got {assignment!r}")
+        default = getattr(cls(), key)
+        text = text.strip()
+        try:
+            if key == "hidden_sizes":
+                return key, tuple(int(part) for part in text.replace("x", ",").split(",") if part)
+            if key == "max_episode_steps":
+                return key, None if text.lower() in ("none", "") else int(text)
+            if isinstance(default, bool):
+                if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                    raise ValueError(text)
+                return key, text.lower() in ("true", "1", "yes")
+            if isinstance(default, int):
+                return key, int(float(text)) if "e" in text.lower() else int(text)
+            if isinstance(default, float):
+                return key, float(text)
+            return key, text
+        except ValueError:
+            raise ConfigError(f"--set {key}: cannot read {text!r} as {type(default).__name__}") from None
+
+
+def _check_choice(name: str, value: str, choices: Any) -> None:
+    allowed = get_args(choices)
+    if value not in allowed:
+        raise ConfigError(f"{name} must be one of {', '.join(allowed)}; got {value!r}")
+
+
+def _check_positive(name: str, value: float) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        raise ConfigError(f"{name} must be positive, got {value!r}")
+
+
+@functools.cache
+def _field_docs(cls: type) -> dict[str, str]:
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs = {}
+    for statement, following in zip(body, body[1:]):
+        if (isinstance(statement, ast.AnnAssign) and isinstance(statement.target, ast.Name)
+                and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)):
+            docs[statement.target.id] = " ".join(str(following.value.value).split())
+    return docs
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # The defaults, the usual modern DDPG settings for small control tasks
+    # (those of the DDPG baseline in Fujimoto et al., 2018, with a larger batch):
+    # - lr 1e-3 for both networks, tau 5e-3, no weight decay: Lillicrap et al.'s
+    #   tau 1e-3 and actor lr 1e-4 learn several times slower on Pendulum;
+    # - batch 256: steadier critic targets for the same number of steps;
+    # - 1000 random steps before learning, to fill the buffer with diverse transitions;
+    # - Gaussian noise 0.1, memoryless, which is as good as Ornstein-Uhlenbeck here;
+    # - alpha 0.6, beta 0.4 -> 1, eps 1e-6: Schaul et al.'s proportional variant.
+    # docs/presets.md shows what these reach on Pendulum-v1, measured.
+    "default": {},
+    # The thesis, chapter 5.2 and Table 5.x: Adam with lr 1e-4 (actor) and 1e-3
+    # (critic), critic L2 1e-2, gamma 0.99, tau 1e-4, minibatch 64, buffer 10000,
+    # 500 episodes of 200 steps, 400-300 networks. It is silent on the rest:
+    # - exploration: Ornstein-Uhlenbeck, theta 0.15, sigma 0.2 (Lillicrap et al.);
+    # - no random warm-up, learning from the first full minibatch (Algorithm 1
+    #   and Lillicrap et al. act with the policy from step one);
+    # - alpha 0.6, beta 0.4 annealed to 1, eps 1e-6 (Schaul et al., proportional).
+    "thesis": {
+        "episodes": 500,
+        "max_episode_steps": 200,
+        "actor_lr": 1e-4,
+        "critic_lr": 1e-3,
+        "critic_weight_decay": 1e-2,
+        "gamma": 0.99,
+        "tau": 1e-4,
+        "batch_size": 64,
+        "buffer_size": 10_000,
+        "random_steps": 0,
+        "learning_starts": 64,
+        "noise": "ou",
+        "noise_sigma": 0.2,
+        "noise_theta": 0.15,
+    },
+}
+
+
+def preset(name: str, **overrides: Any) -> Config:
+    """The named preset (``default`` or ``thesis``) with some settings changed."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return Config().replace(**{**PRESETS[name], **overrides})

@@ -1,0 +1,46 @@
+"""Making the environment: any gymnasium task with Box observations and a bounded Box action space."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers import FlattenObservation, RescaleAction
+
+from .config import Config, ConfigError
+
+__all__ = ["episode_step_limit", "make_env"]
+
+
+def make_env(config: Config) -> gym.Env:
+    """The environment of ``config``: observations flattened, actions rescaled to [-1, 1].
+
+    Raises ConfigError, saying why, for an unknown id or spaces DDPG cannot use.
+    """
+    try:
+        env = gym.make(config.env_id, max_episode_steps=config.max_episode_steps)
+    except gym.error.Error as error:
+        raise ConfigError(f"cannot make environment {config.env_id!r}: {error}") from None
+    observation_space, action_space = env.observation_space, env.action_space
+    if not isinstance(observation_space, gym.spaces.Box):
+        env.close()
+        raise ConfigError(f"{config.env_id} has {type(observation_space).__name__} observations; "
+                          "DDPG's networks need a Box observation space")
+    if not isinstance(action_space, gym.spaces.Box):
+        env.close()
+        raise ConfigError(f"{config.env_id} has a {type(action_space).__name__} action space; DDPG needs a "
+                          "continuous (Box) action space, since its actor outputs real-valued actions")
+    if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
+        env.close()
+        raise ConfigError(f"{config.env_id}'s action space is unbounded; DDPG's tanh actor needs finite bounds")
+    if len(observation_space.shape) != 1:
+        env = FlattenObservation(env)
+    unit = np.ones(action_space.shape, dtype=action_space.dtype)
+    return RescaleAction(env, -unit, unit)
+
+
+def episode_step_limit(env: gym.Env, config: Config) -> int:
+    """The step at which episodes end at the latest (the beta schedule is spread over it)."""
+    limit = config.max_episode_steps or (env.spec.max_episode_steps if env.spec else None)
+    if not limit:
+        raise ConfigError(f"{config.env_id} has no time limit; set max_episode_steps")
+    return int(limit)

@@ -1,0 +1,54 @@
+"""Actor and critic networks of DDPG (Lillicrap et al., 2016), as used by the thesis."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+__all__ = ["Actor", "Critic"]
+
+# Lillicrap et al.: the final layers start near zero (uniform in +-3e-3), so
+# that the first actions and Q-values are near zero; the hidden layers use
+# fan-in uniform initialization.
+_FINAL_LAYER_SCALE = 3e-3
+
+
+def _fan_in_uniform(layer: nn.Linear, bound: float | None = None) -> nn.Linear:
+    limit = 1.0 / math.sqrt(layer.in_features) if bound is None else bound
+    nn.init.uniform_(layer.weight, -limit, limit)
+    nn.init.uniform_(layer.bias, -limit, limit)
+    return layer
+
+
+class Actor(nn.Module):
+    """mu(s): obs -> hidden -> hidden -> tanh, an action in [-1, 1]^act_dim."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, int]) -> None:
+        super().__init__()
+        self.hidden1 = _fan_in_uniform(nn.Linear(obs_dim, hidden[0]))
+        self.hidden2 = _fan_in_uniform(nn.Linear(hidden[0], hidden[1]))
+        self.output = _fan_in_uniform(nn.Linear(hidden[1], act_dim), _FINAL_LAYER_SCALE)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = torch.relu(self.hidden1(obs))
+        x = torch.relu(self.hidden2(x))
+        return torch.tanh(self.output(x))
+
+
+class Critic(nn.Module):
+    """Q(s, a): obs -> hidden, then [hidden, action] -> hidden -> one value per row."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, int]) -> None:
+        super().__init__()
+        self.hidden1 = _fan_in_uniform(nn.Linear(obs_dim, hidden[0]))
+        self.hidden2 = _fan_in_uniform(nn.Linear(hidden[0] + act_dim, hidden[1]))
+        self.output = _fan_in_uniform(nn.Linear(hidden[1], 1), _FINAL_LAYER_SCALE)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        x = torch.relu(self.hidden1(obs))
+        x = torch.relu(self.hidden2(torch.cat((x, act), dim=-1)))
+        # (batch,) rather than (batch, 1): a column would broadcast against the
+        # rewards into a (batch, batch) matrix without any error.
+        return self.output(x).squeeze(-1)

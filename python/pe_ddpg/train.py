@@ -1,0 +1,224 @@
+"""The training loop of DDPG and PE-DDPG: Algorithm 1 of the thesis.
+
+The two algorithms share this loop line for line. PE-DDPG's buffer samples in
+proportion to the TD errors and weights the batch; DDPG's samples uniformly,
+weights every transition 1 and ignores the priority updates.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .agent import Agent, UpdateResult
+from .buffers import PrioritizedReplayBuffer, ReplayBuffer
+from .checkpoint import CheckpointError, latest_checkpoint, read_checkpoint, write_checkpoint
+from .config import Config
+from .envs import episode_step_limit, make_env
+from .noise import ExplorationNoise
+from .run_folder import RunFolder
+
+__all__ = ["TrainResult", "make_buffer", "train"]
+
+# Settings that may differ between a checkpoint and the run that resumes it:
+# they change how long the run goes on or what it writes, not what it computes
+# up to the checkpoint.
+RESUMABLE_CHANGES = frozenset({"episodes", "checkpoint_every", "keep_checkpoints", "tensorboard"})
+
+
+@dataclass
+class TrainResult:
+    """A finished (or stopped) run."""
+
+    run_dir: Path
+    config: Config
+    agent: Agent
+    episodes: list[dict[str, float]]
+    """One row per episode, as in episodes.csv."""
+
+    @property
+    def returns(self) -> list[float]:
+        return [row["return"] for row in self.episodes]
+
+
+def make_buffer(config: Config, obs_dim: int, act_dim: int, seed: int) -> PrioritizedReplayBuffer | ReplayBuffer:
+    """The replay buffer that makes the algorithm: prioritized for PE-DDPG, uniform for DDPG."""
+    if config.prioritized:
+        return PrioritizedReplayBuffer(config.buffer_size, obs_dim, act_dim, alpha=config.alpha,
+                                       eps=config.priority_eps, seed=seed)
+    return ReplayBuffer(config.buffer_size, obs_dim, act_dim, seed=seed)
+
+
+def train(config: Config | None = None, *, out: str | Path | None = None, resume: bool = False,
+          progress: bool | None = None, stop_after: int | None = None) -> TrainResult:
+    """Train DDPG or PE-DDPG as ``config`` says; return the agent and the per-episode records.
+
+    out: the run folder (default ``runs/<env>__<algo>__seed<seed>__<time>``).
+    resume: continue from the newest checkpoint in ``out`` (or start afresh if there is none).
+    progress: show a progress line (default: when standard error is a terminal).
+    stop_after: stop, with a checkpoint, after this many episodes of this call.
+    """
+    config = config or Config()
+    env = make_env(config)
+    steps_per_episode = episode_step_limit(env, config)
+    run = RunFolder.create(out, config, resume=resume)
+    torch.set_num_threads(config.torch_threads)
+    obs_dim = int(np.prod(env.observation_space.shape))
+    act_dim = int(np.prod(env.action_space.shape))
+
+    # One seed, split into independent streams for everything random.
+    env_seed, noise_seed, action_seed, buffer_seed = np.random.SeedSequence(config.seed).generate_state(4)
+    torch.manual_seed(config.seed)
+    agent = Agent.from_config(config, obs_dim, act_dim)
+    buffer = make_buffer(config, obs_dim, act_dim, seed=int(buffer_seed))
+    noise = ExplorationNoise(config.noise, (act_dim,), config.noise_sigma, config.noise_theta, int(noise_seed))
+    random_actions = np.random.default_rng(action_seed)
+    env.reset(seed=int(env_seed))  # seeds the environment's own RNG; every episode below resets from it
+    episodes_done = total_steps = 0
+
+    if resume and (checkpoint_path := latest_checkpoint(run.checkpoints)):
+        checkpoint = read_checkpoint(checkpoint_path)
+        _require_compatible(checkpoint.config, config, checkpoint.path)
+        agent.load_state_dict(checkpoint.agent_state)
+        buffer = checkpoint.buffer
+        torch.set_rng_state(checkpoint.torch_rng)
+        noise.load_state_dict(checkpoint.rng_states["noise"])
+        random_actions.bit_generator.state = checkpoint.rng_states["random_actions"]
+        env.unwrapped.np_random.bit_generator.state = checkpoint.rng_states["env"]
+        episodes_done, total_steps = checkpoint.episodes_done, checkpoint.total_steps
+        run.truncate_episodes(episodes_done)
+
+    def save_checkpoint() -> None:
+        write_checkpoint(run.checkpoints, config=config, episodes_done=episodes_done, total_steps=total_steps,
+                         agent_state=agent.state_dict(), buffer=buffer, keep=config.keep_checkpoints,
+                         rng_states={"noise": noise.state_dict(),
+                                     "random_actions": random_actions.bit_generator.state,
+                                     "env": env.unwrapped.np_random.bit_generator.state})
+
+    # Schaul et al.: beta rises linearly from beta_start to 1 over the planned steps.
+    planned_steps = config.episodes * steps_per_episode
+    display = _Progress(config.episodes, enabled=sys.stderr.isatty() if progress is None else progress)
+    stop_at = config.episodes if stop_after is None else min(config.episodes, episodes_done + stop_after)
+
+    while episodes_done < stop_at:
+        started = time.perf_counter()
+        stats = _EpisodeStats()
+        obs, _ = env.reset()
+        noise.reset()
+        for _ in range(steps_per_episode):
+            if total_steps < config.random_steps:
+                action = random_actions.uniform(-1.0, 1.0, act_dim).astype(np.float32)
+            else:
+                action = np.clip(agent.act(obs) + noise.sample(), -1.0, 1.0).astype(np.float32)
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            buffer.add(obs, action, float(reward), next_obs, bool(terminated))
+            total_steps += 1
+            stats.rewards += float(reward)
+            stats.steps += 1
+
+            if total_steps >= config.learning_starts and total_steps % config.replay_period == 0:
+                beta = config.beta_start + (1.0 - config.beta_start) * min(1.0, total_steps / planned_steps)
+                batch = buffer.sample(config.batch_size, beta=beta)
+                update = agent.update(batch)
+                buffer.update_priorities(batch.indices, update.td_errors, generations=batch.generations)
+                stats.record(update, beta)
+
+            obs = next_obs
+            if terminated or truncated:
+                break
+
+        episodes_done += 1
+        record = stats.summary(episodes_done, total_steps, time.perf_counter() - started)
+        run.append_episode(record)
+        display.show(record, run.returns)
+        if episodes_done % config.checkpoint_every == 0 or episodes_done == stop_at:
+            save_checkpoint()
+
+    display.close()
+    env.close()
+    run.close()
+    return TrainResult(run_dir=run.path, config=config, agent=agent, episodes=run.read_episodes())
+
+
+def _require_compatible(saved: Config, requested: Config, where: Path) -> None:
+    differences = [f"{key}={value!r} (this run: {getattr(requested, key)!r})"
+                   for key, value in saved.to_dict().items()
+                   if key not in RESUMABLE_CHANGES and value != getattr(requested, key)]
+    if differences:
+        raise CheckpointError(f"cannot resume from {where}: it was made with " + ", ".join(differences))
+
+
+@dataclass
+class _EpisodeStats:
+    """Running sums over one episode's steps and updates."""
+
+    rewards: float = 0.0
+    steps: int = 0
+    updates: int = 0
+    td_count: int = 0
+    td_abs_sum: float = 0.0
+    td_square_sum: float = 0.0
+    critic_loss_sum: float = 0.0
+    actor_loss_sum: float = 0.0
+    beta: float = math.nan
+
+    def record(self, update: UpdateResult, beta: float) -> None:
+        magnitudes = np.abs(update.td_errors, dtype=np.float64)
+        self.updates += 1
+        self.td_count += magnitudes.size
+        self.td_abs_sum += float(magnitudes.sum())
+        self.td_square_sum += float(np.dot(magnitudes, magnitudes))
+        self.critic_loss_sum += update.critic_loss
+        self.actor_loss_sum += update.actor_loss
+        self.beta = beta
+
+    def summary(self, episode: int, total_steps: int, wall_seconds: float) -> dict[str, float]:
+        mean = self.td_abs_sum / self.td_count if self.td_count else math.nan
+        variance = self.td_square_sum / self.td_count - mean * mean if self.td_count else math.nan
+        per_update = 1.0 / self.updates if self.updates else math.nan
+        return {
+            "episode": episode,
+            "return": self.rewards,
+            "steps": self.steps,
+            "total_steps": total_steps,
+            "wall_seconds": wall_seconds,
+            "td_abs_sum": self.td_abs_sum,
+            "td_abs_std": math.sqrt(max(variance, 0.0)) if self.td_count else math.nan,
+            "critic_loss": self.critic_loss_sum * per_update,
+            "actor_loss": self.actor_loss_sum * per_update,
+            "beta": self.beta,
+        }
+
+
+@dataclass
+class _Progress:
+    """One line on standard error, rewritten after each episode."""
+
+    total: int
+    enabled: bool
+    _started: float = field(default_factory=time.perf_counter)
+    _steps_at_start: int | None = None
+
+    def show(self, record: dict[str, Any], returns: list[float]) -> None:
+        if not self.enabled:
+            return
+        if self._steps_at_start is None:
+            self._steps_at_start = int(record["total_steps"]) - int(record["steps"])
+        elapsed = time.perf_counter() - self._started
+        rate = (int(record["total_steps"]) - self._steps_at_start) / elapsed if elapsed > 0 else 0.0
+        recent = returns[-10:]
+        sys.stderr.write(f"\repisode {int(record['episode'])}/{self.total}  return {record['return']:9.1f}  "
+                         f"mean of last {len(recent)} {sum(recent) / len(recent):9.1f}  {rate:6.0f} steps/s ")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
