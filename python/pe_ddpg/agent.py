@@ -69,6 +69,14 @@ class Agent:
         with torch.inference_mode():
             return self.actor(torch.as_tensor(obs, dtype=torch.float32)).numpy()
 
+    def critic_loss(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The critic's loss mean_j w_j delta_j^2 (with its graph) and the TD errors delta_j.
+
+        delta_j = r_j + gamma (1 - terminated_j) Q'(s'_j, mu'(s'_j)) - Q(s_j, a_j):
+        only termination stops the bootstrap, a time limit (truncation) does not.
+        """
+        return self._critic_loss(*_tensors(batch))
+
     def update(self, batch: Batch) -> UpdateResult:
         """One step of Algorithm 1 on a minibatch: critic, actor, then the targets.
 
@@ -76,19 +84,13 @@ class Agent:
         weights (all 1 from a uniform buffer); the TD errors it returns are
         the new priorities of the batch's transitions.
         """
-        obs, act, reward, next_obs, terminated, weights = (
-            torch.from_numpy(array) for array in
-            (batch.obs, batch.act, batch.reward, batch.next_obs, batch.terminated, batch.weights))
-        with torch.no_grad():
-            # Only termination stops the bootstrap; a time limit (truncation) does not.
-            target = reward + self.gamma * (1.0 - terminated) * self.critic_target(
-                next_obs, self.actor_target(next_obs))
-        td_errors = target - self.critic(obs, act)
-        critic_loss = (weights * td_errors.square()).mean()
+        tensors = _tensors(batch)
+        critic_loss, td_errors = self._critic_loss(*tensors)
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
 
+        obs = tensors[0]
         actor_loss = -self.critic(obs, self.actor(obs)).mean()
         # Gradients for the actor only: the critic's own would be thrown away.
         gradients = torch.autograd.grad(actor_loss, self._actor_parameters)
@@ -99,6 +101,14 @@ class Agent:
         with torch.no_grad():
             torch._foreach_lerp_(self._targets, self._online, self.tau)
         return UpdateResult(td_errors.detach().numpy(), critic_loss.item(), actor_loss.item())
+
+    def _critic_loss(self, obs: torch.Tensor, act: torch.Tensor, reward: torch.Tensor, next_obs: torch.Tensor,
+                     terminated: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            target = reward + self.gamma * (1.0 - terminated) * self.critic_target(
+                next_obs, self.actor_target(next_obs))
+        td_errors = target - self.critic(obs, act)
+        return (weights * td_errors.square()).mean(), td_errors
 
     def state_dict(self) -> dict[str, Any]:
         """Everything that changes during training (for checkpoints)."""
@@ -137,6 +147,12 @@ class Agent:
         agent = cls(obs_dim, act_dim, **hyperparameters)
         agent.load_state_dict(state)
         return agent
+
+
+def _tensors(batch: Batch) -> tuple[torch.Tensor, ...]:
+    """The batch's arrays as tensors sharing their memory: obs, act, reward, next_obs, terminated, weights."""
+    return tuple(torch.from_numpy(array) for array in
+                 (batch.obs, batch.act, batch.reward, batch.next_obs, batch.terminated, batch.weights))
 
 
 def _frozen_copy(network: torch.nn.Module) -> torch.nn.Module:

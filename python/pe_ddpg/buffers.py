@@ -73,7 +73,9 @@ class _Persistence:
         encoded += b" " * _padding(_PREAMBLE.size + len(encoded))
         chunks: list[bytes | memoryview] = [_PREAMBLE.pack(MAGIC, FORMAT_VERSION, len(encoded)), encoded]
         for _, array in arrays:
-            chunks += [memoryview(array).cast("B"), bytes(_padding(array.nbytes))]
+            # Flat first: memoryview refuses to cast a shape with a zero in it,
+            # such as the (0, width) rows of an empty buffer.
+            chunks += [memoryview(array.reshape(-1)).cast("B"), bytes(_padding(array.nbytes))]
 
         def write(handle: BinaryIO) -> None:
             checksum = 0

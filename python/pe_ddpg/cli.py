@@ -1,20 +1,23 @@
-"""The ``pe-ddpg`` command: train, evaluate (and the thesis experiments)."""
+"""The ``pe-ddpg`` command: train, evaluate, reproduce the thesis, sweep a setting."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from .buffers import BufferFileError
 from .checkpoint import CheckpointError
 from .config import PRESETS, Config, ConfigError, preset
+from .study import StudyError
 
 __all__ = ["main"]
 
 # Errors that come from what the user asked for: reported in one line, without a traceback.
-USER_ERRORS = (ConfigError, CheckpointError, BufferFileError, FileNotFoundError)
+USER_ERRORS = (ConfigError, CheckpointError, BufferFileError, FileNotFoundError, StudyError)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -73,6 +76,77 @@ def _evaluate(options: argparse.Namespace) -> int:
     return 0
 
 
+def _reproduce(options: argparse.Namespace) -> int:
+    from .report import load_run_set, write_reproduction_report
+    from .study import RunSpec, run_path, run_study
+
+    algos = _list(options.algos, "--algos")
+    unknown = sorted(set(algos) - {"ddpg", "pe-ddpg"})
+    if unknown:
+        raise ConfigError(f"--algos: unknown algorithm(s) {', '.join(unknown)}; choose from ddpg, pe-ddpg")
+    base = _study_config(options)
+    specs = [RunSpec(f"{algo}-seed{seed:02d}", base.replace(algo=algo, seed=seed))
+             for algo in algos for seed in range(options.seeds)]
+    root = Path(options.out)
+    run_study(specs, root, workers=options.workers, progress=False if options.quiet else None)
+    runs = {algo: load_run_set({s.config.seed: run_path(root, s.name) for s in specs if s.config.algo == algo},
+                               base.batch_size) for algo in algos}
+    write_reproduction_report(root, runs, title=f"Thesis Tables 5.3-5.6 recomputed, preset {options.preset}",
+                              command=_command_line())
+    print(f"tables in {root / 'tables.md'}, numbers in {root / 'summary.json'}, figures fig_5_*.png")
+    return 0
+
+
+def _sweep(options: argparse.Namespace) -> int:
+    from .report import load_run_set, write_sweep_report
+    from .study import RunSpec, run_path, run_study
+
+    base = _study_config(options).replace(algo="pe-ddpg")
+    values = [Config.parse_setting(f"{options.param}={text}")[1] for text in _list(options.values, "--values")]
+    configs = {value: base.replace(**{options.param: value}) for value in values}
+    specs = [RunSpec(f"{options.param}={value}-seed{seed:02d}", config.replace(seed=seed))
+             for value, config in configs.items() for seed in range(options.seeds)]
+    root = Path(options.out)
+    run_study(specs, root, workers=options.workers, progress=False if options.quiet else None)
+    runs = {str(value): load_run_set({s.config.seed: run_path(root, s.name) for s in specs
+                                      if getattr(s.config, options.param) == value}, config.batch_size)
+            for value, config in configs.items()}
+    write_sweep_report(root, options.param, runs, command=_command_line())
+    print(f"results in {root / 'sweep.md'} and {root / f'fig_sweep_{options.param}.png'}")
+    return 0
+
+
+def _study_config(options: argparse.Namespace) -> Config:
+    if options.seeds < 1:
+        raise ConfigError(f"--seeds must be positive, got {options.seeds}")
+    if options.workers < 1:
+        raise ConfigError(f"--workers must be positive, got {options.workers}")
+    changes = dict(Config.parse_setting(assignment) for assignment in options.set or ())
+    return preset(options.preset, episodes=options.episodes, **changes)
+
+
+def _list(text: str, option: str) -> list[str]:
+    items = [item.strip() for item in text.split(",") if item.strip()]
+    if not items:
+        raise ConfigError(f"{option} needs at least one value")
+    return items
+
+
+def _command_line() -> str:
+    return " ".join(["pe-ddpg", *sys.argv[1:]])
+
+
+def _add_study_options(command: argparse.ArgumentParser) -> None:
+    command.add_argument("--out", required=True, help="study folder (runs/ inside, results beside)")
+    command.add_argument("--preset", choices=tuple(PRESETS), default="thesis")
+    command.add_argument("--seeds", type=int, default=20, help="seeds 0 .. N-1 (default: 20, as the thesis)")
+    command.add_argument("--episodes", type=int, default=500)
+    command.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                         help="parallel runs, one process and one torch thread each (default: one per core)")
+    command.add_argument("--set", action="append", metavar="KEY=VALUE", help="change any setting (repeatable)")
+    command.add_argument("--quiet", action="store_true", help="no progress line")
+
+
 def _parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -99,4 +173,17 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--episodes", type=int, default=10)
     evaluate.add_argument("--seed", type=int, default=0)
     evaluate.set_defaults(command=_evaluate)
+
+    reproduce = commands.add_parser("reproduce", help="the thesis's comparison: Tables 5.3-5.6, Figures 5.2-5.3",
+                                    description="Train every (algorithm, seed) pair, resumably, in parallel; "
+                                                "then recompute the thesis's tables and figures.")
+    _add_study_options(reproduce)
+    reproduce.add_argument("--algos", default="ddpg,pe-ddpg")
+    reproduce.set_defaults(command=_reproduce)
+
+    sweep = commands.add_parser("sweep", help="PE-DDPG with several values of one setting (Figures 5.4-5.5)")
+    _add_study_options(sweep)
+    sweep.add_argument("--param", required=True, help="the setting, e.g. buffer_size or batch_size")
+    sweep.add_argument("--values", required=True, help="comma-separated values, e.g. 1000,10000,100000")
+    sweep.set_defaults(command=_sweep)
     return parser

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,13 +58,15 @@ def make_buffer(config: Config, obs_dim: int, act_dim: int, seed: int) -> Priori
 
 
 def train(config: Config | None = None, *, out: str | Path | None = None, resume: bool = False,
-          progress: bool | None = None, stop_after: int | None = None) -> TrainResult:
+          progress: bool | None = None, stop_after: int | None = None,
+          on_episode: Callable[[dict[str, float]], None] | None = None) -> TrainResult:
     """Train DDPG or PE-DDPG as ``config`` says; return the agent and the per-episode records.
 
     out: the run folder (default ``runs/<env>__<algo>__seed<seed>__<time>``).
     resume: continue from the newest checkpoint in ``out`` (or start afresh if there is none).
     progress: show a progress line (default: when standard error is a terminal).
     stop_after: stop, with a checkpoint, after this many episodes of this call.
+    on_episode: called with each episode's record (the row of episodes.csv) as it ends.
     """
     config = config or Config()
     env = make_env(config)
@@ -83,7 +86,8 @@ def train(config: Config | None = None, *, out: str | Path | None = None, resume
     env.reset(seed=int(env_seed))  # seeds the environment's own RNG; every episode below resets from it
     episodes_done = total_steps = 0
 
-    if resume and (checkpoint_path := latest_checkpoint(run.checkpoints)):
+    checkpoint_path = latest_checkpoint(run.checkpoints) if resume else None
+    if checkpoint_path is not None:
         checkpoint = read_checkpoint(checkpoint_path)
         _require_compatible(checkpoint.config, config, checkpoint.path)
         agent.load_state_dict(checkpoint.agent_state)
@@ -93,6 +97,8 @@ def train(config: Config | None = None, *, out: str | Path | None = None, resume
         random_actions.bit_generator.state = checkpoint.rng_states["random_actions"]
         env.unwrapped.np_random.bit_generator.state = checkpoint.rng_states["env"]
         episodes_done, total_steps = checkpoint.episodes_done, checkpoint.total_steps
+    if resume:
+        # Episodes after the checkpoint (or all, without one) are done again.
         run.truncate_episodes(episodes_done)
 
     def save_checkpoint() -> None:
@@ -138,6 +144,8 @@ def train(config: Config | None = None, *, out: str | Path | None = None, resume
         record = stats.summary(episodes_done, total_steps, time.perf_counter() - started)
         run.append_episode(record)
         display.show(record, run.returns)
+        if on_episode is not None:
+            on_episode(record)
         if episodes_done % config.checkpoint_every == 0 or episodes_done == stop_at:
             save_checkpoint()
 

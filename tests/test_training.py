@@ -1,0 +1,146 @@
+"""The training loop: smoke runs, determinism, resume, termination vs truncation, learning."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from pe_ddpg import CheckpointError, ConfigError, load_buffer, preset, train
+from pe_ddpg.checkpoint import latest_checkpoint
+
+# Small networks and short episodes: a few hundred steps per run.
+FAST = {"episodes": 3, "max_episode_steps": 100, "hidden_sizes": (32, 32), "checkpoint_every": 1}
+
+
+def rows(run_dir: Path, drop: tuple[str, ...] = ("wall_seconds",)) -> list[dict[str, str]]:
+    with (run_dir / "episodes.csv").open() as handle:
+        return [{k: v for k, v in row.items() if k not in drop} for row in csv.DictReader(handle)]
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "pe-ddpg"])
+def test_smoke_run_writes_every_output(tmp_path: Path, algo: str) -> None:
+    config = preset("thesis", algo=algo, **FAST)
+    result = train(config, out=tmp_path / "run", progress=False)
+    assert len(result.returns) == 3 and all(np.isfinite(result.returns))
+    table = rows(tmp_path / "run", drop=())
+    assert list(table[0]) == ["episode", "return", "steps", "total_steps", "wall_seconds", "td_abs_sum",
+                              "td_abs_std", "critic_loss", "actor_loss", "beta"]
+    assert [int(r["total_steps"]) for r in table] == [100, 200, 300]
+    assert all(float(r["td_abs_sum"]) > 0 and float(r["wall_seconds"]) > 0 for r in table)
+    assert float(table[-1]["beta"]) == pytest.approx(1.0)
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["algo"] == algo
+    checkpoint = latest_checkpoint(tmp_path / "run" / "checkpoints")
+    assert checkpoint is not None and checkpoint.name == "episode-000003"
+    buffer = load_buffer(checkpoint / "buffer.bin")
+    assert len(buffer) == 300
+    assert type(buffer).__name__ == ("PrioritizedReplayBuffer" if algo == "pe-ddpg" else "ReplayBuffer")
+
+
+def test_the_same_seed_gives_the_same_returns(tmp_path: Path) -> None:
+    config = preset("thesis", **FAST)
+    first = train(config, out=tmp_path / "a", progress=False)
+    second = train(config, out=tmp_path / "b", progress=False)
+    other_seed = train(config.replace(seed=1), out=tmp_path / "c", progress=False)
+    assert first.returns == second.returns
+    assert rows(tmp_path / "a") == rows(tmp_path / "b")
+    assert first.returns != other_seed.returns
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "pe-ddpg"])
+def test_a_resumed_run_equals_one_never_stopped(tmp_path: Path, algo: str) -> None:
+    config = preset("thesis", algo=algo, **{**FAST, "episodes": 4, "checkpoint_every": 3})
+    train(config, out=tmp_path / "whole", progress=False)
+    train(config, out=tmp_path / "parts", progress=False, stop_after=2)
+    assert len(rows(tmp_path / "parts")) == 2
+    resumed = train(config, out=tmp_path / "parts", progress=False, resume=True)
+    assert len(resumed.returns) == 4
+    assert rows(tmp_path / "parts") == rows(tmp_path / "whole")
+
+
+def test_resume_redoes_the_episodes_after_the_last_checkpoint(tmp_path: Path) -> None:
+    config = preset("thesis", **{**FAST, "episodes": 4, "checkpoint_every": 2})
+    train(config, out=tmp_path / "whole", progress=False)
+    train(config, out=tmp_path / "crashed", progress=False, stop_after=2)
+    train(config.replace(episodes=3), out=tmp_path / "crashed", progress=False, resume=True)
+    # Episode 3 ran, but the last checkpoint is from episode 2 (as after a crash).
+    shutil.rmtree(tmp_path / "crashed" / "checkpoints" / "episode-000003")
+    train(config, out=tmp_path / "crashed", progress=False, resume=True)
+    assert rows(tmp_path / "crashed") == rows(tmp_path / "whole")
+
+
+def test_resume_refuses_a_checkpoint_of_another_run(tmp_path: Path) -> None:
+    config = preset("thesis", **FAST)
+    train(config, out=tmp_path / "run", progress=False)
+    for change in ({"algo": "ddpg"}, {"seed": 3}, {"batch_size": 32}, {"env_id": "MountainCarContinuous-v0"}):
+        with pytest.raises(CheckpointError, match=f"{next(iter(change))}="):
+            train(config.replace(**change), out=tmp_path / "run", progress=False, resume=True)
+    # More episodes is a continuation, not another run.
+    assert len(train(config.replace(episodes=4), out=tmp_path / "run", progress=False, resume=True).returns) == 4
+
+
+def test_an_existing_run_is_not_overwritten(tmp_path: Path) -> None:
+    config = preset("thesis", **FAST)
+    train(config, out=tmp_path / "run", progress=False)
+    before = rows(tmp_path / "run", drop=())
+    with pytest.raises(ConfigError, match="already holds a run"):
+        train(config, out=tmp_path / "run", progress=False)
+    assert rows(tmp_path / "run", drop=()) == before
+
+
+class _TerminatesEveryOtherEpisode(gym.Env[np.ndarray, np.ndarray]):
+    """Terminates at step 5 of odd episodes; even ones run into the time limit (8 steps).
+
+    (train() resets once to seed the environment, so its episodes are 1, 2, 3, ...)
+    """
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    action_space = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
+
+    def __init__(self) -> None:
+        self.episode = -1
+        self.t = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, object] | None = None):  # type: ignore[override]
+        super().reset(seed=seed)
+        self.episode += 1
+        self.t = 0
+        return np.array([self.episode * 100.0], np.float32), {}
+
+    def step(self, action: np.ndarray):  # type: ignore[override]
+        self.t += 1
+        terminated = self.episode % 2 == 1 and self.t == 5
+        return np.array([self.episode * 100.0 + self.t], np.float32), -float(abs(action[0])), terminated, False, {}
+
+
+gym.register("PeDdpgTest/TerminatesEveryOtherEpisode-v0", entry_point=_TerminatesEveryOtherEpisode,
+             max_episode_steps=8)
+
+
+def test_only_termination_is_stored_as_terminal(tmp_path: Path) -> None:
+    config = preset("default", env_id="PeDdpgTest/TerminatesEveryOtherEpisode-v0", episodes=4,
+                    hidden_sizes=(8, 8), batch_size=4, random_steps=0, learning_starts=4)
+    result = train(config, out=tmp_path / "run", progress=False)
+    assert [int(r["steps"]) for r in result.episodes] == [5, 8, 5, 8]
+    state = load_buffer(latest_checkpoint(tmp_path / "run" / "checkpoints") / "buffer.bin")._export_state()  # type: ignore[operator]
+    obs, next_obs, terminated = state["rows"][:, 0], state["rows"][:, 3], state["rows"][:, 4]
+    assert len(obs) == 26
+    # The terminal step of each odd episode, and nothing else: the last steps of
+    # the even episodes were truncated by the time limit and must bootstrap.
+    assert sorted(next_obs[terminated == 1.0].tolist()) == [105.0, 305.0]
+    assert set(next_obs[terminated == 0.0].tolist()) >= {208.0, 408.0}
+    assert np.array_equal(obs[terminated == 1.0], [104.0, 304.0])
+
+
+@pytest.mark.slow
+def test_the_default_preset_learns_pendulum(tmp_path: Path) -> None:
+    # A random policy scores about -1200 per episode; the default preset, tuned to
+    # learn fast, is far above that within 25 episodes (5000 steps).
+    result = train(preset("default", episodes=25, seed=0), out=tmp_path / "run", progress=False)
+    assert np.mean(result.returns[:5]) < -900
+    assert np.mean(result.returns[-5:]) > -600
