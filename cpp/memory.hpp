@@ -86,7 +86,11 @@ template <class T>
 class LargeArray {
  public:
   LargeArray(std::size_t size, const T& value, std::size_t offset = 0)
-      : bytes_((size + offset) * sizeof(T)), alignment_(bytes_ >= kHugePage ? kHugePage : kCacheLine) {
+      : bytes_(saturating_multiply(saturating_add(size, offset), sizeof(T))),
+        alignment_(bytes_ >= kHugePage ? kHugePage : kCacheLine) {
+    if (bytes_ == std::numeric_limits<std::size_t>::max())
+      throw OutOfMemory("an array of " + std::to_string(size) + " elements of " + std::to_string(sizeof(T)) +
+                        " bytes can never fit in memory");
     raw_ = static_cast<T*>(::operator new(bytes_, std::align_val_t{alignment_}));
 #if defined(__linux__) && defined(MADV_HUGEPAGE)
     if (alignment_ == kHugePage) madvise(raw_, bytes_, MADV_HUGEPAGE);

@@ -58,6 +58,12 @@ class PrioritizedSampler {
         max_leaf_(std::numeric_limits<double>::max() / (4.0 * static_cast<double>(capacity))) {
     check_arguments(alpha, eps);
     refresh_new_priority();
+    // The first transitions get (1 + eps)^alpha: past the limit (or inf) the
+    // sum would overflow and the weights turn NaN, so refuse such a pair.
+    if (!(new_priority_ <= max_leaf_))
+      throw std::invalid_argument("alpha = " + number_text(alpha) + " and eps = " + number_text(eps) +
+                                  " give new transitions the priority (1 + eps)^alpha = " + number_text(new_priority_) +
+                                  ", more than the " + number_text(max_leaf_) + " a buffer of this capacity can sum");
   }
 
   static void check_arguments(double alpha, double eps) {
@@ -101,14 +107,11 @@ class PrioritizedSampler {
     } else if (beta == 1.0) {
       for (std::size_t k = 0; k < n; ++k) weights[k] = static_cast<float>(p_min / tree_.leaf(static_cast<std::size_t>(slots[k])));
     } else {
-      // The weights are float32, so float32 pow (twice as fast) is as exact as
-      // they can be, except for ratios below float32's normal range.
-      const auto beta_f = static_cast<float>(beta);
-      for (std::size_t k = 0; k < n; ++k) {
-        const double ratio = p_min / tree_.leaf(static_cast<std::size_t>(slots[k]));
-        weights[k] = ratio >= static_cast<double>(FLT_MIN) ? std::pow(static_cast<float>(ratio), beta_f)
-                                                           : static_cast<float>(std::pow(ratio, beta));
-      }
+      // pow in double, rounded once to float32. A float32 pow is not enough:
+      // beta rounded to float32 is off by up to 2^-25 relative, and that error
+      // is multiplied by |ln ratio| (up to 87 above FLT_MIN): 40 ulps.
+      for (std::size_t k = 0; k < n; ++k)
+        weights[k] = static_cast<float>(std::pow(p_min / tree_.leaf(static_cast<std::size_t>(slots[k])), beta));
     }
   }
 

@@ -6,6 +6,7 @@
 #include <cstdint>
 #include <limits>
 #include <stdexcept>
+#include <string>
 #include <vector>
 
 #include "memory.hpp"
@@ -53,9 +54,12 @@ class SumTree {
   double leaf(std::size_t slot) const { return nodes_[first_leaf_ + slot].sum; }
 
   // Bytes a tree of this capacity holds, for the up-front memory check.
+  // Saturates at SIZE_MAX: a capacity past kMaxCapacity, or a tree whose bytes
+  // overflow a size_t, can never be allocated, and require_memory says so.
   static std::size_t bytes_for(std::size_t capacity) {
+    if (capacity > kMaxCapacity) return std::numeric_limits<std::size_t>::max();
     const int depth = depth_for(capacity);
-    return (first_leaf_for(depth) + (std::size_t{1} << (2 * depth)) + kPadding) * sizeof(Node);
+    return saturating_multiply(first_leaf_for(depth) + (std::size_t{1} << (2 * depth)) + kPadding, sizeof(Node));
   }
 
   // Sets leaf slots[k] to values[k] for k in [0, n), in order, so the last of
@@ -137,8 +141,14 @@ class SumTree {
   // Queries walked down together: their residuals and nodes (8 KiB) stay in L1.
   static constexpr std::size_t kBlock = 512;
 
+  // 4^31, the largest power of four a size_t holds: 4^d for a larger capacity
+  // would shift by 64 bits or more (undefined behaviour, in practice an endless loop).
+  static constexpr std::size_t kMaxCapacity = std::size_t{1} << 62;
+
   // The smallest depth d with 4^d >= capacity.
   static int depth_for(std::size_t capacity) {
+    if (capacity > kMaxCapacity)
+      throw OutOfMemory("SumTree: a capacity of " + std::to_string(capacity) + " slots can never fit in memory");
     int depth = 0;
     while ((std::size_t{1} << (2 * depth)) < capacity) ++depth;
     return depth;

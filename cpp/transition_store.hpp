@@ -43,7 +43,7 @@ class TransitionStore {
         act_dim_(act_dim),
         width_(width_for(obs_dim, act_dim)),
         stride_(width_ + kGenerationWords),
-        rows_(capacity * stride_, 0.0f) {
+        rows_(saturating_multiply(capacity, stride_), 0.0f) {
     if (capacity == 0) throw std::invalid_argument("capacity must be at least 1");
   }
 
@@ -182,12 +182,27 @@ class TransitionStore {
   }
 
   static void check_finite(const char* field, const float* values, std::size_t rows, std::size_t width) {
-    for (std::size_t i = 0; i < rows * width; ++i) {
+    if (all_finite(values, rows * width)) return;
+    for (std::size_t i = 0; i < rows * width; ++i)
       if (!std::isfinite(values[i]))
         throw std::invalid_argument(std::string(field) + ": row " + std::to_string(i / width) +
                                     " holds NaN or inf (or a value beyond float32's range)");
-    }
   }
+
+  // A float is NaN or infinite exactly when its exponent bits are all ones. The
+  // check is on the bits, without a branch per value, so that it vectorizes:
+  // validating a batch costs a fraction of copying it.
+  static bool all_finite(const float* values, std::size_t n) {
+    std::uint32_t special = 0;
+    for (std::size_t i = 0; i < n; ++i) {
+      std::uint32_t bits;
+      std::memcpy(&bits, values + i, sizeof bits);
+      special |= static_cast<std::uint32_t>((bits & kExponent) == kExponent);
+    }
+    return special == 0;
+  }
+
+  static constexpr std::uint32_t kExponent = 0x7f800000u;
 
   std::size_t capacity_;
   std::size_t obs_dim_;
