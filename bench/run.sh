@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# The benchmarks in one command: sets up the peers' venv (the first time, or
+# when bench/requirements.txt changed), installs pe_ddpg from this tree, makes
+# TorchRL's C++ trees loadable beside the pinned torch, and runs the suites.
+#
+#   bash bench/run.sh                 # everything (the full replay benchmark: a few minutes)
+#   bash bench/run.sh --quick         # everything, quick (the replay part: under a minute once set up)
+#   bash bench/run.sh replay [OPTS]   # one suite; OPTS as in: python bench/replay_bench.py --help
+#
+# Environment: VENV (default .venv-bench), PYTHON (the interpreter that makes the venv, default python3).
+# torch stays pinned to 2.13.0 by requirements/cpu.txt: on this machine that is a local CPU wheel,
+# while an unpinned torch would download a multi-GB CUDA build.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+suite=all
+case "${1:-}" in
+  replay | training | all) suite=$1; shift ;;
+esac
+
+VENV=${VENV:-.venv-bench}
+PY="$VENV/bin/python"
+if [[ ! -x $PY ]]; then
+  "${PYTHON:-python3}" -m venv "$VENV"
+fi
+stamp="$VENV/.bench-requirements"
+if ! cat requirements/cpu.txt bench/requirements.txt | cmp -s - "$stamp"; then
+  "$PY" -m pip install -q -c requirements/cpu.txt torch
+  "$PY" -m pip install -q -c requirements/cpu.txt -r bench/requirements.txt
+  cat requirements/cpu.txt bench/requirements.txt > "$stamp"
+fi
+# pe_ddpg as this tree has it, rebuilt on every run (seconds when the C++ is unchanged), in its own
+# build folder so that it never touches the development venv's build/.
+"$PY" -m pip install -q -c requirements/cpu.txt --force-reinstall --no-deps \
+  --config-settings=build-dir='build/bench-{wheel_tag}' .
+# TorchRL's prebuilt C++ part may not load beside torch 2.13.0: compile its sources once (cached).
+"$PY" bench/torchrl_ext.py >&2
+
+if [[ $suite == replay || $suite == all ]]; then
+  "$PY" bench/replay_bench.py "$@"
+fi
+if [[ $suite == training || $suite == all ]]; then
+  # Hook for issue 4's training-loop benchmark (DDPG vs PE-DDPG vs Stable-Baselines3): it lives in
+  # bench/training_bench.py, takes the same --quick and --out options, and writes training.json.
+  if [[ -f bench/training_bench.py ]]; then
+    "$PY" bench/training_bench.py "$@"
+  else
+    echo "bench/training_bench.py (the training-loop benchmark of issue 4) is not written yet: skipped" >&2
+  fi
+fi
