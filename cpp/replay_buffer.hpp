@@ -95,7 +95,10 @@ class ReplayBuffer {
       throw std::invalid_argument("beta must be in [0, 1], got " + number_text(beta));
     std::lock_guard<std::mutex> lock(mutex_);
     if (store_.size() == 0) throw std::invalid_argument("cannot sample from an empty buffer: add transitions first");
-    sampler_.sample(store_.size(), n, beta, rng_, slots, weights);
+    sampler_.draw(store_.size(), n, rng_, slots);
+    // The rows are fetched from memory while the weights are computed.
+    store_.prefetch(slots, n);
+    sampler_.weigh(slots, n, beta, weights);
     store_.gather(slots, n, out, generations);
   }
 

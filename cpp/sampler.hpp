@@ -19,8 +19,18 @@ namespace pe_ddpg {
 
 // Both samplers have the same interface, so the replay buffer is written once:
 //   on_write(slots, n)                      new transitions were stored there
-//   sample(size, n, beta, rng, slots, w)    draw n slots in [0, size), their weights
+//   draw(size, n, rng, slots)               n slots in [0, size)
+//   weigh(slots, n, beta, weights)          their importance weights
 //   update(slots, priorities, keep, n)      new priorities (a no-op for the uniform sampler)
+
+// A batch of n slots in [0, size) and their importance weights: what the
+// replay buffer does (with the rows prefetched between the two steps).
+template <class Sampler>
+void sample_batch(Sampler& sampler, std::size_t size, std::size_t n, double beta, Rng& rng, std::int64_t* slots,
+                  float* weights) {
+  sampler.draw(size, n, rng, slots);
+  sampler.weigh(slots, n, beta, weights);
+}
 
 // Uniform sampling with replacement, as in DDPG: every weight is 1.
 class UniformSampler {
@@ -32,11 +42,12 @@ class UniformSampler {
 
   void on_write(const std::int64_t*, std::size_t) {}
 
-  void sample(std::size_t size, std::size_t n, double /*beta*/, Rng& rng, std::int64_t* slots, float* weights) {
-    for (std::size_t k = 0; k < n; ++k) {
-      slots[k] = static_cast<std::int64_t>(rng.below(size));
-      weights[k] = 1.0f;
-    }
+  void draw(std::size_t size, std::size_t n, Rng& rng, std::int64_t* slots) {
+    for (std::size_t k = 0; k < n; ++k) slots[k] = static_cast<std::int64_t>(rng.below(size));
+  }
+
+  void weigh(const std::int64_t*, std::size_t n, double /*beta*/, float* weights) const {
+    std::fill(weights, weights + n, 1.0f);
   }
 
   void update(const std::int64_t*, const double*, const std::uint8_t*, std::size_t) {}
@@ -91,7 +102,7 @@ class PrioritizedSampler {
   // Stratified sampling: [0, total) is cut into n equal ranges and one target is
   // drawn uniformly in each. The targets come out sorted, so the batch shares
   // the upper paths of the tree and the slots come out sorted too.
-  void sample(std::size_t /*size*/, std::size_t n, double beta, Rng& rng, std::int64_t* slots, float* weights) {
+  void draw(std::size_t /*size*/, std::size_t n, Rng& rng, std::int64_t* slots) {
     const double total = tree_.total();
     if (!(total > 0.0))
       throw std::invalid_argument("cannot sample: every stored priority is zero (eps = 0 and every |td error| was 0)");
@@ -99,6 +110,9 @@ class PrioritizedSampler {
     targets_.resize(n);
     for (std::size_t k = 0; k < n; ++k) targets_[k] = (static_cast<double>(k) + rng.uniform()) * stride;
     tree_.find(targets_.data(), n, slots);
+  }
+
+  void weigh(const std::int64_t* slots, std::size_t n, double beta, float* weights) const {
     // (N P(i))^-beta / max_j (N P(j))^-beta = (p_min / p_i)^beta: the N and the
     // total cancel, the ratio is <= 1, and beta = 0 gives exactly 1.
     const double p_min = tree_.min_positive();
@@ -110,8 +124,15 @@ class PrioritizedSampler {
       // pow in double, rounded once to float32. A float32 pow is not enough:
       // beta rounded to float32 is off by up to 2^-25 relative, and that error
       // is multiplied by |ln ratio| (up to 87 above FLT_MIN): 40 ulps.
-      for (std::size_t k = 0; k < n; ++k)
-        weights[k] = static_cast<float>(std::pow(p_min / tree_.leaf(static_cast<std::size_t>(slots[k])), beta));
+      // A ratio below DBL_MIN (priorities more than ~308 decades apart) has lost
+      // its precision or underflowed to 0, while its power may still be a normal
+      // float32 (1e-448 ** 0.0625 = 1e-28): take that one through the logarithms.
+      for (std::size_t k = 0; k < n; ++k) {
+        const double leaf = tree_.leaf(static_cast<std::size_t>(slots[k]));
+        const double ratio = p_min / leaf;
+        weights[k] = static_cast<float>(ratio >= DBL_MIN ? std::pow(ratio, beta)
+                                                         : std::exp(beta * (std::log(p_min) - std::log(leaf))));
+      }
     }
   }
 

@@ -103,13 +103,17 @@ class TransitionStore {
     size_ = size_ + n < capacity_ ? size_ + n : capacity_;
   }
 
+  // Starts fetching the rows of slots[0, n) into the cache. The rows a batch
+  // gathers are random lines of a table far larger than the cache: asking for
+  // all of them before copying any overlaps the misses.
+  void prefetch(const std::int64_t* slots, std::size_t n) const {
+    for (std::size_t k = 0; k < n; ++k) PE_DDPG_PREFETCH(&rows_[static_cast<std::size_t>(slots[k]) * stride_]);
+  }
+
   // Copies the transitions at slots[0, n) (each < size) into out, and their
-  // generations into generations_out.
+  // generations into generations_out (prefetch them first).
   void gather(const std::int64_t* slots, std::size_t n, const TransitionFields<float>& out,
               std::int64_t* generations_out) const {
-    // The rows are random lines of a table that may be far larger than the
-    // cache: asking for all of them first overlaps the misses.
-    for (std::size_t k = 0; k < n; ++k) PE_DDPG_PREFETCH(&rows_[static_cast<std::size_t>(slots[k]) * stride_]);
     for (std::size_t k = 0; k < n; ++k) {
       const std::size_t slot = static_cast<std::size_t>(slots[k]);
       const float* row = &rows_[slot * stride_];

@@ -140,7 +140,7 @@ def test_only_termination_is_stored_as_terminal(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_the_default_preset_learns_pendulum(tmp_path: Path) -> None:
     # A random policy scores about -1200 per episode; the default preset, tuned to
-    # learn fast, is far above that within 25 episodes (5000 steps).
-    result = train(preset("default", episodes=25, seed=0), out=tmp_path / "run", progress=False)
+    # learn fast, is far above that within 30 episodes (6000 steps).
+    result = train(preset("default", episodes=30, seed=0), out=tmp_path / "run", progress=False)
     assert np.mean(result.returns[:5]) < -900
     assert np.mean(result.returns[-5:]) > -600

@@ -148,7 +148,7 @@ TEST(stratified_samples_are_sorted_with_weights_p_min_over_p_to_the_beta) {
     for (std::size_t n : {1, 2, 64, 513, 4096}) {
       std::vector<std::int64_t> slots(n, -1);
       std::vector<float> weights(n, -1.0f);
-      sampler.sample(size, n, beta, rng, slots.data(), weights.data());
+      sample_batch(sampler, size, n, beta, rng, slots.data(), weights.data());
       CHECK(std::is_sorted(slots.begin(), slots.end()));
       long bad = 0;
       for (std::size_t k = 0; k < n; ++k) {
@@ -173,7 +173,7 @@ TEST(weights_for_tiny_ratios) {
   PrioritizedSampler sampler = filled(4, 4, {1e-40, 1.0, 1e-20, 1e10}, 1.0, 0.0);
   std::vector<std::int64_t> slots(4096);
   std::vector<float> weights(4096);
-  sampler.sample(4, 4096, 0.5, rng, slots.data(), weights.data());
+  sample_batch(sampler, 4, 4096, 0.5, rng, slots.data(), weights.data());
   for (std::size_t k = 0; k < 4096; ++k) {
     const double ratio = 1e-40 / sampler.tree().leaf(static_cast<std::size_t>(slots[k]));
     CHECK(weights[k] > 0.0f);
@@ -195,7 +195,7 @@ TEST(weights_are_exact_to_float32_for_large_log_ratios) {
       const double beta = 0.05 + 0.95 * rng.uniform();
       std::int64_t slots[64];
       float weights[64];
-      sampler.sample(2, 64, beta, rng, slots, weights);
+      sample_batch(sampler, 2, 64, beta, rng, slots, weights);
       for (int k = 0; k < 64; ++k) {
         const double expected = std::pow(small / sampler.tree().leaf(static_cast<std::size_t>(slots[k])), beta);
         const double error = std::fabs(weights[k] - expected) / expected;
@@ -216,7 +216,7 @@ TEST(equal_priorities_give_one_sample_per_stratum) {
     for (std::size_t times : {1, 3}) {
       std::vector<std::int64_t> slots(size * times);
       std::vector<float> weights(size * times);
-      sampler.sample(size, size * times, 0.4, rng, slots.data(), weights.data());
+      sample_batch(sampler, size, size * times, 0.4, rng, slots.data(), weights.data());
       for (std::size_t k = 0; k < slots.size(); ++k) {
         CHECK_EQ(slots[k], static_cast<std::int64_t>(k / times));
         CHECK_EQ(weights[k], 1.0f);
@@ -234,7 +234,7 @@ TEST(sampling_frequencies_follow_the_priorities) {
     std::vector<float> weights(batch);
     const long draws = 210000;
     for (long d = 0; d < draws; d += static_cast<long>(batch)) {
-      sampler.sample(5, batch, 0.4, rng, slots.data(), weights.data());
+      sample_batch(sampler, 5, batch, 0.4, rng, slots.data(), weights.data());
       for (std::int64_t s : slots) ++counts[static_cast<std::size_t>(s)];
     }
     long total = 0;
@@ -253,7 +253,7 @@ TEST(sampling_with_every_priority_zero_throws_and_draws_nothing) {
   const Rng::State before = rng.state();
   std::int64_t slot = -1;
   float weight = -1.0f;
-  CHECK_THROWS(sampler.sample(4, 1, 0.4, rng, &slot, &weight), std::invalid_argument);
+  CHECK_THROWS(sample_batch(sampler, 4, 1, 0.4, rng, &slot, &weight), std::invalid_argument);
   CHECK(rng.state() == before);
   CHECK_EQ(slot, std::int64_t{-1});
 }
@@ -291,7 +291,7 @@ TEST(uniform_sampler_draws_uniformly_with_unit_weights) {
   std::vector<std::int64_t> slots(100);
   std::vector<float> weights(100);
   for (int round = 0; round < 700; ++round) {
-    sampler.sample(7, 100, 0.4, rng, slots.data(), weights.data());
+    sample_batch(sampler, 7, 100, 0.4, rng, slots.data(), weights.data());
     for (std::size_t k = 0; k < 100; ++k) {
       REQUIRE(slots[k] >= 0 && slots[k] < 7);
       REQUIRE(weights[k] == 1.0f);

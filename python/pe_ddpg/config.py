@@ -100,6 +100,9 @@ class Config:
     torch_threads: int = 1
     """Threads torch may use; 1 is fastest for these small networks and keeps runs bit-reproducible."""
 
+    flush_denormals: bool = True
+    """Flush subnormal floats to zero in torch's CPU kernels. Adam's moments of weights whose gradient is exactly zero (dead ReLU units) decay into the subnormal range within a few hundred steps, and arithmetic on subnormals is about 100 times slower on x86: without this, steps get 2-3 times slower after a few thousand."""
+
     checkpoint_every: int = 10
     """Episodes between checkpoints (a checkpoint is also written when the run ends or is stopped)."""
 

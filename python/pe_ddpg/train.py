@@ -73,6 +73,7 @@ def train(config: Config | None = None, *, out: str | Path | None = None, resume
     steps_per_episode = episode_step_limit(env, config)
     run = RunFolder.create(out, config, resume=resume)
     torch.set_num_threads(config.torch_threads)
+    torch.set_flush_denormal(config.flush_denormals)
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
 
