@@ -121,18 +121,15 @@ class PrioritizedSampler {
     } else if (beta == 1.0) {
       for (std::size_t k = 0; k < n; ++k) weights[k] = static_cast<float>(p_min / tree_.leaf(static_cast<std::size_t>(slots[k])));
     } else {
-      // pow in double, rounded once to float32. A float32 pow is not enough:
-      // beta rounded to float32 is off by up to 2^-25 relative, and that error
-      // is multiplied by |ln ratio| (up to 87 above FLT_MIN): 40 ulps.
-      // A ratio below DBL_MIN (priorities more than ~308 decades apart) has lost
-      // its precision or underflowed to 0, while its power may still be a normal
-      // float32 (1e-448 ** 0.0625 = 1e-28): take that one through the logarithms.
-      for (std::size_t k = 0; k < n; ++k) {
-        const double leaf = tree_.leaf(static_cast<std::size_t>(slots[k]));
-        const double ratio = p_min / leaf;
-        weights[k] = static_cast<float>(ratio >= DBL_MIN ? std::pow(ratio, beta)
-                                                         : std::exp(beta * (std::log(p_min) - std::log(leaf))));
-      }
+      // exp(beta (ln p_min - ln p_i)), in double and rounded once to float32:
+      // cheaper than pow, and its error (about 1e-13 relative) is far below
+      // float32's 6e-8. (A float32 pow is not enough: beta rounded to float32
+      // is off by up to 2^-25, an error multiplied by |ln ratio|.) Through the
+      // logarithms, priorities more than 308 decades apart, whose ratio
+      // underflows a double, still get their weight (1e-448 ** 0.0625 = 1e-28).
+      const double log_min = std::log(p_min);
+      for (std::size_t k = 0; k < n; ++k)
+        weights[k] = static_cast<float>(std::exp(beta * (log_min - std::log(tree_.leaf(static_cast<std::size_t>(slots[k]))))));
     }
   }
 

@@ -116,12 +116,19 @@ class SumTree {
   // end on a leaf of priority zero (padding, or eps = 0). Those rare targets are
   // walked again by the careful rule of descend_positive(), which never enters a
   // subtree of sum zero; so every returned slot has a positive priority.
+  //
+  // Sorted targets (stratified batches are) skip the top of the tree: one
+  // sweep along a level with about as many nodes as targets puts every target
+  // in its node there, instead of a walk down to it for each one.
   void find(const double* targets, std::size_t n, std::int64_t* slots) const {
     residuals_.assign(targets, targets + n);
     walk_.assign(n, 0);
+    const int start = std::is_sorted(targets, targets + n) ? sweep_level(n) : 0;
+    if (start > 0) sweep(start, walk_.data(), residuals_.data(), n);
     for (std::size_t begin = 0; begin < n; begin += kBlock) {
       const std::size_t count = std::min(n - begin, kBlock);
-      for (int level = 0; level < depth_; ++level) walk_one_level(walk_.data() + begin, residuals_.data() + begin, count);
+      for (int level = start; level < depth_; ++level)
+        walk_one_level(walk_.data() + begin, residuals_.data() + begin, count);
     }
     for (std::size_t t = 0; t < n; ++t) {
       if (nodes_[walk_[t]].sum > 0.0) slots[t] = static_cast<std::int64_t>(walk_[t] - first_leaf_);
@@ -156,6 +163,29 @@ class SumTree {
   // Nodes above the leaves: 1 + 4 + ... + 4^(depth - 1).
   static std::size_t first_leaf_for(int depth) { return ((std::size_t{1} << (2 * depth)) - 1) / 3; }
   static std::size_t parent(std::size_t node) { return (node - 1) >> 2; }
+
+  // The deepest level with at most n nodes, above the leaves (0: none worth it).
+  int sweep_level(std::size_t n) const {
+    int level = 0;
+    while (level + 1 < depth_ && (std::size_t{1} << (2 * (level + 1))) <= n) ++level;
+    return level;
+  }
+
+  // Puts each of the sorted targets in the node of `level` whose prefix range
+  // holds it, by one pass along that level's nodes, left to right. The running
+  // prefix is summed along the level rather than down the tree, so a target
+  // within rounding of a boundary may land on either side of it; either is a
+  // correct draw, and a landing in a zero subtree is caught after the walk.
+  void sweep(int level, std::size_t* node, double* residual, std::size_t n) const {
+    const std::size_t first = first_leaf_for(level), last = first + (std::size_t{1} << (2 * level)) - 1;
+    std::size_t current = first;
+    double prefix = 0.0;
+    for (std::size_t t = 0; t < n; ++t) {
+      while (current < last && residual[t] >= prefix + nodes_[current].sum) prefix += nodes_[current++].sum;
+      node[t] = current;
+      residual[t] -= prefix;
+    }
+  }
 
   // Moves each node one level down, to the child whose prefix range holds its
   // residual target. The prefix sums grow with the child's position, so the
