@@ -8,7 +8,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-
 from pe_ddpg import Agent
 
 OBS_DIM, ACT_DIM = 3, 2
@@ -74,9 +73,9 @@ def test_critic_loss_is_the_importance_weighted_mean_of_squared_td_errors() -> N
         single = make_batch(**{k: v[j:j + 1] for k, v in vars(batch).items()})
         _, td_j = agent.critic_loss(single)  # type: ignore[arg-type]
         (td_j.square().sum() * float(weights[j]) / len(weights)).backward()
-        for total, parameter in zip(expected, agent.critic.parameters()):
+        for total, parameter in zip(expected, agent.critic.parameters(), strict=True):
             total += parameter.grad  # type: ignore[operator]
-    for got, want in zip(gradient, expected):
+    for got, want in zip(gradient, expected, strict=True):
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-7)
     assert loss.item() == pytest.approx(float(np.mean(weights * td.detach().numpy() ** 2)), rel=1e-5)
     # Transitions of weight 0 do not move the critic at all.
@@ -94,7 +93,8 @@ def test_update_reports_td_errors_measured_before_it_and_moves_the_targets_by_ta
     result = agent.update(batch)  # type: ignore[arg-type]
     np.testing.assert_allclose(result.td_errors, before.detach().numpy(), rtol=1e-6)
     assert result.td_errors.shape == (6,)
-    for old, new, online in zip(target_before, agent.critic_target.parameters(), agent.critic.parameters()):
+    for old, new, online in zip(target_before, agent.critic_target.parameters(), agent.critic.parameters(),
+                                strict=True):
         torch.testing.assert_close(new, old + 0.25 * (online - old))
 
 
@@ -126,7 +126,8 @@ class _Payload:
         return (print, ("this must never run",))
 
 
-def test_loading_never_runs_code_from_the_file(tmp_path: pytest.TempPathFactory, capsys: pytest.CaptureFixture[str]) -> None:
+def test_loading_never_runs_code_from_the_file(tmp_path: pytest.TempPathFactory,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "evil.pt"  # type: ignore[operator]
     torch.save({"hyperparameters": _Payload()}, path)
     with pytest.raises(ValueError, match="not a readable pe_ddpg agent file"):

@@ -7,7 +7,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from pe_ddpg.cli import main
 
 
@@ -35,7 +34,7 @@ def run_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, s
 ])
 def test_bad_arguments_exit_with_one_line(args: list[str], message: str, tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
-    code, out, err = run_cli(["train", "--out", str(tmp_path / "run"), "--quiet", *args], capsys)
+    code, _, err = run_cli(["train", "--out", str(tmp_path / "run"), "--quiet", *args], capsys)
     assert code == 2
     assert err.startswith("pe-ddpg: error: ") and message in err
     assert err.count("\n") == 1 and "Traceback" not in err

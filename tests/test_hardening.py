@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from pe_ddpg import CheckpointError, PrioritizedReplayBuffer, preset, train
 from pe_ddpg.checkpoint import latest_checkpoint, read_checkpoint
 

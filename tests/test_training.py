@@ -10,7 +10,6 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-
 from pe_ddpg import CheckpointError, ConfigError, load_buffer, preset, train
 from pe_ddpg.checkpoint import latest_checkpoint
 

@@ -54,9 +54,9 @@ class Agent:
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=actor_lr, fused=True)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=critic_lr,
                                                  weight_decay=critic_weight_decay, fused=True)
-        self._actor_parameters = list(self.actor.parameters())
-        self._online = [*self.actor.parameters(), *self.critic.parameters()]
-        self._targets = [*self.actor_target.parameters(), *self.critic_target.parameters()]
+        self._actor_parameters: list[torch.Tensor] = list(self.actor.parameters())
+        self._online: list[torch.Tensor] = [*self.actor.parameters(), *self.critic.parameters()]
+        self._targets: list[torch.Tensor] = [*self.actor_target.parameters(), *self.critic_target.parameters()]
 
     @classmethod
     def from_config(cls, config: Config, obs_dim: int, act_dim: int) -> Agent:
@@ -67,7 +67,8 @@ class Agent:
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The deterministic policy's action mu(obs), float32 in [-1, 1]."""
         with torch.inference_mode():
-            return self.actor(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+            action: np.ndarray = self.actor(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+        return action
 
     def critic_loss(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """The critic's loss mean_j w_j delta_j^2 (with its graph) and the TD errors delta_j.
@@ -87,14 +88,14 @@ class Agent:
         tensors = _tensors(batch)
         critic_loss, td_errors = self._critic_loss(*tensors)
         self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        critic_loss.backward()  # type: ignore[no-untyped-call]
         self.critic_optimizer.step()
 
         obs = tensors[0]
         actor_loss = -self.critic(obs, self.actor(obs)).mean()
         # Gradients for the actor only: the critic's own would be thrown away.
         gradients = torch.autograd.grad(actor_loss, self._actor_parameters)
-        for parameter, gradient in zip(self._actor_parameters, gradients):
+        for parameter, gradient in zip(self._actor_parameters, gradients, strict=True):
             parameter.grad = gradient
         self.actor_optimizer.step()
 
@@ -125,7 +126,7 @@ class Agent:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         mine, theirs = self.hyperparameters, state["hyperparameters"]
         shape_keys = ("obs_dim", "act_dim", "hidden_sizes")
-        if any(tuple(np.atleast_1d(mine[k])) != tuple(np.atleast_1d(theirs[k])) for k in shape_keys):
+        if any(_as_tuple(mine[k]) != _as_tuple(theirs[k]) for k in shape_keys):
             raise ValueError("the saved networks have other shapes: "
                              + ", ".join(f"{k} {theirs[k]} (here {mine[k]})" for k in shape_keys))
         for name in ("actor", "critic", "actor_target", "critic_target", "actor_optimizer", "critic_optimizer"):
@@ -153,6 +154,10 @@ def _tensors(batch: Batch) -> tuple[torch.Tensor, ...]:
     """The batch's arrays as tensors sharing their memory: obs, act, reward, next_obs, terminated, weights."""
     return tuple(torch.from_numpy(array) for array in
                  (batch.obs, batch.act, batch.reward, batch.next_obs, batch.terminated, batch.weights))
+
+
+def _as_tuple(value: Any) -> tuple[Any, ...]:
+    return tuple(value) if isinstance(value, list | tuple) else (value,)
 
 
 def _frozen_copy(network: torch.nn.Module) -> torch.nn.Module:

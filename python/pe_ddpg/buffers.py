@@ -75,7 +75,7 @@ class _Persistence:
         for _, array in arrays:
             # Flat first: memoryview refuses to cast a shape with a zero in it,
             # such as the (0, width) rows of an empty buffer.
-            chunks += [memoryview(array.reshape(-1)).cast("B"), bytes(_padding(array.nbytes))]
+            chunks += [memoryview(array.reshape(-1)).cast("B"), bytes(_padding(array.nbytes))]  # type: ignore[arg-type]
 
         def write(handle: BinaryIO) -> None:
             checksum = 0
@@ -94,14 +94,15 @@ class _Persistence:
         checksum does not match), holds another kind of buffer, or describes a
         state the engine could not have reached.
         """
-        return _load(path, cls)
+        buffer: _Buffer = _load(path, cls)
+        return buffer
 
     def __reduce__(self) -> tuple[Any, ...]:
         return (_rebuild, (type(self), self._arguments(), self._export_state()))
 
     def __repr__(self) -> str:
         arguments = ", ".join(f"{key}={value!r}" for key, value in self._arguments().items())
-        return f"{type(self).__name__}({arguments}, len={len(self)})"  # type: ignore[arg-type]
+        return f"{type(self).__name__}({arguments}, len={len(self)})"
 
 
 class PrioritizedReplayBuffer(_Persistence, _core.PrioritizedReplayBuffer):
@@ -149,7 +150,8 @@ class ReplayBuffer(_Persistence, _core.ReplayBuffer):
 
 def load_buffer(path: str | os.PathLike[str]) -> PrioritizedReplayBuffer | ReplayBuffer:
     """Read a buffer file written by either buffer's save(), whichever kind it holds."""
-    return _load(path, None)
+    buffer: PrioritizedReplayBuffer | ReplayBuffer = _load(path, None)
+    return buffer
 
 
 def _load(path: str | os.PathLike[str], expected: type[Any] | None) -> Any:
@@ -160,7 +162,7 @@ def _load(path: str | os.PathLike[str], expected: type[Any] | None) -> Any:
         kind = header["kind"]
         if kind not in kinds:
             raise BufferFileError(f"unknown buffer kind {kind!r}")
-        if expected is not None and expected._KIND != kind:
+        if expected is not None and kind != expected._KIND:
             raise BufferFileError(f"holds a {kind}, not a {expected._KIND}")
         return _rebuild(expected or kinds[kind], header["arguments"], {**header["state"], **arrays})
     except BufferFileError as error:
@@ -169,7 +171,7 @@ def _load(path: str | os.PathLike[str], expected: type[Any] | None) -> Any:
         raise BufferFileError(f"{path}: not a valid buffer file ({error})") from None
 
 
-def _rebuild(cls: type[_Buffer], arguments: dict[str, Any], state: dict[str, Any]) -> _Buffer:
+def _rebuild(cls: type[Any], arguments: dict[str, Any], state: dict[str, Any]) -> Any:
     arguments = {**arguments, "obs_shape": tuple(arguments["obs_shape"]),
                  "act_shape": tuple(arguments["act_shape"])}
     buffer = cls(**arguments, seed=0)

@@ -23,7 +23,7 @@ USER_ERRORS = (ConfigError, CheckpointError, BufferFileError, FileNotFoundError,
 def main(argv: Sequence[str] | None = None) -> int:
     arguments = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
-    if not arguments or arguments[0].startswith("-") and arguments[0] not in ("-h", "--help", "--version"):
+    if not arguments or (arguments[0].startswith("-") and arguments[0] not in ("-h", "--help", "--version")):
         arguments.insert(0, "train")  # `pe-ddpg` alone trains with the defaults
     options = parser.parse_args(arguments)
     try:

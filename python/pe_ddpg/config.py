@@ -12,6 +12,7 @@ import ast
 import dataclasses
 import functools
 import inspect
+import itertools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -47,7 +48,8 @@ class Config:
     """Steps after which an episode is truncated; None keeps the environment's own limit (200 on Pendulum)."""
 
     hidden_sizes: tuple[int, int] = (400, 300)
-    """Units of the two hidden layers of actor and critic (Lillicrap et al., 2016); the action enters the critic at the second."""
+    """Units of the two hidden layers of actor and critic (Lillicrap et al., 2016); the action enters the critic at the
+    second."""
 
     actor_lr: float = 1e-3
     """Adam learning rate of the actor."""
@@ -80,7 +82,8 @@ class Config:
     """Step at which updates begin (it must leave at least one transition in the buffer)."""
 
     alpha: float = 0.6
-    """Prioritization exponent: P(i) is proportional to (|delta_i| + eps) ** alpha; 0 is uniform (Schaul et al., 2016)."""
+    """Prioritization exponent: P(i) is proportional to (|delta_i| + eps) ** alpha; 0 is uniform (Schaul et al., 2016).
+    """
 
     beta_start: float = 0.4
     """Importance-sampling exponent at the start; annealed linearly to 1 at the last step (Schaul et al., 2016)."""
@@ -89,7 +92,8 @@ class Config:
     """Added to |delta| so that no transition's priority is zero."""
 
     noise: NoiseKind = "gaussian"
-    """Exploration noise added to the policy's action: ``gaussian`` (independent per step) or ``ou`` (Ornstein-Uhlenbeck)."""
+    """Exploration noise added to the policy's action: ``gaussian`` (independent per step) or ``ou`` (Ornstein-
+    Uhlenbeck)."""
 
     noise_sigma: float = 0.1
     """Noise scale, in units of half the action range (actions are rescaled to [-1, 1])."""
@@ -101,7 +105,9 @@ class Config:
     """Threads torch may use; 1 is fastest for these small networks and keeps runs bit-reproducible."""
 
     flush_denormals: bool = True
-    """Flush subnormal floats to zero in torch's CPU kernels. Adam's moments of weights whose gradient is exactly zero (dead ReLU units) decay into the subnormal range within a few hundred steps, and arithmetic on subnormals is about 100 times slower on x86: without this, steps get 2-3 times slower after a few thousand."""
+    """Flush subnormal floats to zero in torch's CPU kernels. Adam's moments of weights whose gradient is exactly zero
+    (dead ReLU units) decay into the subnormal range within a few hundred steps, and arithmetic on subnormals is
+    about 100 times slower on x86: without this, steps get 2-3 times slower after a few thousand."""
 
     checkpoint_every: int = 10
     """Episodes between checkpoints (a checkpoint is also written when the run ends or is stopped)."""
@@ -168,7 +174,7 @@ class Config:
     @classmethod
     def field_docs(cls) -> dict[str, str]:
         """Each setting's docstring, read from this file's source."""
-        return _field_docs(cls)
+        return _field_docs(cls.__qualname__)
 
     @classmethod
     def parse_setting(cls, assignment: str) -> tuple[str, Any]:
@@ -210,11 +216,11 @@ def _check_positive(name: str, value: float) -> None:
 
 
 @functools.cache
-def _field_docs(cls: type) -> dict[str, str]:
-    tree = ast.parse(inspect.getsource(cls))
+def _field_docs(name: str) -> dict[str, str]:
+    tree = ast.parse(inspect.getsource(globals()[name]))
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs = {}
-    for statement, following in zip(body, body[1:]):
+    for statement, following in itertools.pairwise(body):
         if (isinstance(statement, ast.AnnAssign) and isinstance(statement.target, ast.Name)
                 and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)):
             docs[statement.target.id] = " ".join(str(following.value.value).split())

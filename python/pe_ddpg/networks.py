@@ -51,4 +51,5 @@ class Critic(nn.Module):
         x = torch.relu(self.hidden2(torch.cat((x, act), dim=-1)))
         # (batch,) rather than (batch, 1): a column would broadcast against the
         # rewards into a (batch, batch) matrix without any error.
-        return self.output(x).squeeze(-1)
+        value: torch.Tensor = self.output(x).squeeze(-1)
+        return value

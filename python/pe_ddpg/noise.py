@@ -25,18 +25,20 @@ class ExplorationNoise:
         self.sigma = sigma
         self.theta = theta
         self._rng = np.random.default_rng(seed)
-        self._state = np.zeros(shape)
+        self._state: np.ndarray = np.zeros(shape)
 
     def reset(self) -> None:
         """Start a new episode."""
         self._state[:] = 0.0
 
     def sample(self) -> np.ndarray:
-        draw = self._rng.standard_normal(self._state.shape)
+        draw: np.ndarray = self._rng.standard_normal(self._state.shape)
         if self.kind == "gaussian":
-            return self.sigma * draw
+            scaled: np.ndarray = self.sigma * draw
+            return scaled
         self._state += -self.theta * self._state + self.sigma * draw
-        return self._state.copy()
+        state: np.ndarray = self._state.copy()
+        return state
 
     def state_dict(self) -> dict[str, Any]:
         return {"rng": self._rng.bit_generator.state, "state": self._state.tolist()}

@@ -81,14 +81,14 @@ def load_run_set(paths: dict[int, Path], batch_size: int) -> RunSet:
 
 
 def _mean(values: np.ndarray) -> np.ndarray:
-    return values.mean(axis=(-2, -1))
+    return np.asarray(values.mean(axis=(-2, -1)))
 
 
 def _pooled_std(values: np.ndarray) -> np.ndarray:
     flat = values.reshape(*values.shape[:-2], -1)
     if flat.shape[-1] < 2:
         return np.full(flat.shape[:-1], math.nan)
-    return flat.std(axis=-1, ddof=1)
+    return np.asarray(flat.std(axis=-1, ddof=1))
 
 
 # Each statistic maps arrays of shape (..., seeds, episodes) to shape (...),
@@ -157,8 +157,9 @@ def write_reproduction_report(root: Path, runs: dict[str, RunSet], *, title: str
     lines = [f"# {title}", ""]
     if command:
         lines += [f"Command: `{command}`", ""]
-    lines += [f"Runs: {', '.join(f'{ALGORITHM_NAMES[a]} {len(r.seeds)} seeds x {r.returns.shape[1]} episodes' for a, r in runs.items())}."
-              " Thesis: 20 seeds x 500 episodes. Brackets: 95% bootstrap interval over seeds.", ""]
+    sizes = ", ".join(f"{ALGORITHM_NAMES[algo]} {len(run.seeds)} seeds x {run.returns.shape[1]} episodes"
+                      for algo, run in runs.items())
+    lines += [f"Runs: {sizes}. Thesis: 20 seeds x 500 episodes. Brackets: 95% bootstrap interval over seeds.", ""]
     for table, heading in TABLES.items():
         lines += [f"## {heading}", "", _markdown_table(tables[table], thesis, table), ""]
     lines += ["## Wall time per episode (minutes)", "", "| | ours | thesis |", "| --- | --- | --- |"]
@@ -166,8 +167,9 @@ def write_reproduction_report(root: Path, runs: dict[str, RunSet], *, title: str
         name = ALGORITHM_NAMES[algo]
         lines.append(f"| {name} | {minutes:.4f} | {thesis['wall_minutes_per_episode'][name]} |")
     if {"ddpg", "pe-ddpg"} <= set(wall):
-        lines.append(f"| PE-DDPG / DDPG | {wall['pe-ddpg'] / wall['ddpg']:.3f} | "
-                     f"{thesis['wall_minutes_per_episode']['PE-DDPG'] / thesis['wall_minutes_per_episode']['DDPG']:.3f} |")
+        theirs = thesis["wall_minutes_per_episode"]
+        ratio = wall["pe-ddpg"] / wall["ddpg"]
+        lines.append(f"| PE-DDPG / DDPG | {ratio:.3f} | {theirs['PE-DDPG'] / theirs['DDPG']:.3f} |")
     (root / "tables.md").write_text("\n".join(lines) + "\n")
 
     _plot_curves(root / "fig_5_2_return.png", {ALGORITHM_NAMES[a]: r.returns for a, r in runs.items()},

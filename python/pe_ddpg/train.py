@@ -74,8 +74,8 @@ def train(config: Config | None = None, *, out: str | Path | None = None, resume
     run = RunFolder.create(out, config, resume=resume)
     torch.set_num_threads(config.torch_threads)
     torch.set_flush_denormal(config.flush_denormals)
-    obs_dim = int(np.prod(env.observation_space.shape))
-    act_dim = int(np.prod(env.action_space.shape))
+    obs_dim = int(np.prod(env.observation_space.shape or ()))
+    act_dim = int(np.prod(env.action_space.shape or ()))
 
     # One seed, split into independent streams for everything random.
     env_seed, noise_seed, action_seed, buffer_seed = np.random.SeedSequence(config.seed).generate_state(4)
