@@ -85,8 +85,10 @@ def _reproduce(options: argparse.Namespace) -> int:
     if unknown:
         raise ConfigError(f"--algos: unknown algorithm(s) {', '.join(unknown)}; choose from ddpg, pe-ddpg")
     base = _study_config(options)
+    # Seed by seed, the algorithms side by side: both then run under the same
+    # load, which keeps their wall times comparable.
     specs = [RunSpec(f"{algo}-seed{seed:02d}", base.replace(algo=algo, seed=seed))
-             for algo in algos for seed in range(options.seeds)]
+             for seed in range(options.seeds) for algo in algos]
     root = Path(options.out)
     run_study(specs, root, workers=options.workers, progress=False if options.quiet else None)
     runs = {algo: load_run_set({s.config.seed: run_path(root, s.name) for s in specs if s.config.algo == algo},
