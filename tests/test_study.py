@@ -1,0 +1,78 @@
+"""Studies: finished runs are skipped, interrupted ones continue; reproduce and sweep write every file."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from pe_ddpg import preset, train
+from pe_ddpg.cli import main
+from pe_ddpg.study import RunSpec, is_finished, run_path, run_study
+
+TINY = {"episodes": 3, "max_episode_steps": 30, "hidden_sizes": (8, 8), "learning_starts": 10,
+        "checkpoint_every": 1}
+TINY_SETTINGS = ["--set", "max_episode_steps=30", "--set", "hidden_sizes=8,8", "--set", "learning_starts=10",
+                 "--set", "checkpoint_every=1"]
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with (path / "episodes.csv").open() as handle:
+        return [{k: v for k, v in row.items() if k != "wall_seconds"} for row in csv.DictReader(handle)]
+
+
+def test_finished_runs_are_skipped_and_interrupted_ones_continue(tmp_path: Path) -> None:
+    finished = RunSpec("finished", preset("thesis", seed=1, **TINY))
+    interrupted = RunSpec("interrupted", preset("thesis", seed=2, **TINY))
+    train(finished.config, out=run_path(tmp_path, "finished"), progress=False)
+    train(interrupted.config, out=run_path(tmp_path, "interrupted"), progress=False, stop_after=1)
+    before = (run_path(tmp_path, "finished") / "episodes.csv").stat().st_mtime_ns
+    assert is_finished(run_path(tmp_path, "finished"), finished.config)
+    assert not is_finished(run_path(tmp_path, "interrupted"), interrupted.config)
+
+    run_study([finished, interrupted], tmp_path, workers=2, progress=False)
+    assert (run_path(tmp_path, "finished") / "episodes.csv").stat().st_mtime_ns == before
+    assert is_finished(run_path(tmp_path, "interrupted"), interrupted.config)
+    train(interrupted.config, out=tmp_path / "uninterrupted", progress=False)
+    assert rows(run_path(tmp_path, "interrupted")) == rows(tmp_path / "uninterrupted")
+
+
+def test_a_tiny_reproduce_writes_every_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "study"
+    args = ["reproduce", "--out", str(out), "--seeds", "2", "--episodes", "3", "--workers", "2", "--quiet",
+            *TINY_SETTINGS]
+    assert main(args) == 0
+    for name in ("tables.md", "summary.json", "fig_5_2_return.png", "fig_5_3_td_error.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert sorted(p.name for p in (out / "runs").iterdir()) == [
+        "ddpg-seed00", "ddpg-seed01", "pe-ddpg-seed00", "pe-ddpg-seed01"]
+    assert all(len(rows(p)) == 3 for p in (out / "runs").iterdir())
+    first = {p.name: rows(p) for p in (out / "runs").iterdir()}
+    # Run again: nothing is recomputed, and the report is rebuilt from the same runs.
+    assert main(args) == 0
+    assert {p.name: rows(p) for p in (out / "runs").iterdir()} == first
+    assert "tables in" in capsys.readouterr().out
+
+
+def test_a_tiny_sweep_writes_its_figure(tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--out", str(out), "--param", "batch_size", "--values", "4,8", "--seeds", "1",
+                 "--episodes", "3", "--workers", "2", "--quiet", *TINY_SETTINGS]) == 0
+    assert (out / "fig_sweep_batch_size.png").stat().st_size > 0
+    assert (out / "sweep.md").exists() and (out / "sweep.json").exists()
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["batch_size=4-seed00", "batch_size=8-seed00"]
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["reproduce", "--seeds", "0"], "--seeds must be positive"),
+    (["reproduce", "--workers", "0"], "--workers must be positive"),
+    (["reproduce", "--algos", "ddpg,td3"], "unknown algorithm(s) td3"),
+    (["sweep", "--param", "nope", "--values", "1"], "known key"),
+])
+def test_bad_study_arguments_are_one_line(args: list[str], message: str, tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        main([*args, "--out", str(tmp_path / "x")])
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
