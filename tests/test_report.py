@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from pe_ddpg.report import (
     bootstrap_interval,
     interval_statistics,

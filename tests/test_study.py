@@ -6,7 +6,6 @@ import csv
 from pathlib import Path
 
 import pytest
-
 from pe_ddpg import preset, train
 from pe_ddpg.cli import main
 from pe_ddpg.study import RunSpec, is_finished, run_path, run_study
