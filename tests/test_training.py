@@ -136,6 +136,19 @@ def test_only_termination_is_stored_as_terminal(tmp_path: Path) -> None:
     assert np.array_equal(obs[terminated == 1.0], [104.0, 304.0])
 
 
+def test_tensorboard_scalars_are_written_or_the_missing_package_is_named(tmp_path: Path) -> None:
+    config = preset("thesis", **{**FAST, "episodes": 2}, tensorboard=True)
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        with pytest.raises(ConfigError, match="needs the tensorboard package"):
+            train(config, out=tmp_path / "run", progress=False)
+        assert not (tmp_path / "run").exists()
+        return
+    train(config, out=tmp_path / "run", progress=False)
+    assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+
+
 @pytest.mark.slow
 def test_the_default_preset_learns_pendulum(tmp_path: Path) -> None:
     # A random policy scores about -1200 per episode; the default preset, tuned to

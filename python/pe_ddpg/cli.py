@@ -40,6 +40,8 @@ def config_from_options(options: argparse.Namespace) -> Config:
     for name, option in (("algo", "algo"), ("env_id", "env"), ("episodes", "episodes"), ("seed", "seed")):
         if getattr(options, option, None) is not None:
             changes[name] = getattr(options, option)
+    if getattr(options, "tensorboard", False):
+        changes["tensorboard"] = True
     for assignment in options.set or ():
         key, value = Config.parse_setting(assignment)
         changes[key] = value
@@ -166,6 +168,7 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--out", help="run folder (default: runs/<env>__<algo>__seed<seed>__<time>)")
     train.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     train.add_argument("--set", action="append", metavar="KEY=VALUE", help="change any setting (repeatable)")
+    train.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars (<out>/tensorboard)")
     train.add_argument("--quiet", action="store_true", help="no progress line")
     train.add_argument("--list-settings", action="store_true", help="list every setting with its default")
     train.set_defaults(command=_train)

@@ -32,18 +32,13 @@ class RunFolder:
         self.checkpoints = path / "checkpoints"
         self._csv_path = path / "episodes.csv"
         self.returns: list[float] = []
-        self._tensorboard: Any = None
-        if config.tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError:
-                raise ConfigError("tensorboard=True needs the tensorboard package "
-                                  "(pip install 'pe-ddpg[tensorboard]')") from None
-            self._tensorboard = SummaryWriter(str(path / "tensorboard"))
+        self._tensorboard: Any = _summary_writer(path / "tensorboard") if config.tensorboard else None
 
     @classmethod
     def create(cls, out: str | Path | None, config: Config, *, resume: bool) -> RunFolder:
         path = Path(out) if out is not None else default_run_path(config)
+        if config.tensorboard:
+            _summary_writer(None)  # fails before anything is written when tensorboard is missing
         if not resume and ((path / "episodes.csv").exists() or (path / "checkpoints").exists()):
             raise ConfigError(f"{path} already holds a run: resume it, or choose another output folder")
         path.mkdir(parents=True, exist_ok=True)
@@ -85,6 +80,16 @@ class RunFolder:
             handle.write(("\n".join(lines) + "\n").encode())
 
         atomic_write(self._csv_path, write)
+
+
+def _summary_writer(folder: Path | None) -> Any:
+    """A TensorBoard writer into ``folder`` (None: only check that one can be made)."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise ConfigError("tensorboard=True needs the tensorboard package "
+                          "(pip install 'pe-ddpg[tensorboard]')") from None
+    return SummaryWriter(str(folder)) if folder is not None else None
 
 
 def _format(value: float) -> str:
