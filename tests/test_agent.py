@@ -143,3 +143,16 @@ def test_loading_networks_of_other_shapes_is_refused(tmp_path: pytest.TempPathFa
     other = Agent(OBS_DIM + 1, ACT_DIM, hidden_sizes=(16, 12))
     with pytest.raises(ValueError, match="other shapes"):
         other.load_state_dict(torch.load(tmp_path / "a.pt", weights_only=True))  # type: ignore[operator]
+
+
+def test_batch_weight_normalization_divides_by_the_minibatch_maximum() -> None:
+    weights = np.array([0.01, 0.02, 0.04, 0.01, 0.02, 0.005], np.float32)
+    buffer_scaled = make_agent(weight_normalization="buffer")
+    batch_scaled = make_agent(weight_normalization="batch")
+    batch = make_batch(weights=weights)
+    loss, td = buffer_scaled.critic_loss(batch)  # type: ignore[arg-type]
+    rescaled, td_again = batch_scaled.critic_loss(batch)  # type: ignore[arg-type]
+    torch.testing.assert_close(td, td_again)
+    assert rescaled.item() == pytest.approx(loss.item() / 0.04, rel=1e-5)
+    with pytest.raises(ValueError, match="weight_normalization"):
+        make_agent(weight_normalization="global")

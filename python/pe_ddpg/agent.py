@@ -40,12 +40,16 @@ class Agent:
 
     def __init__(self, obs_dim: int, act_dim: int, *, hidden_sizes: tuple[int, int] = (400, 300),
                  actor_lr: float = 1e-3, critic_lr: float = 1e-3, critic_weight_decay: float = 0.0,
-                 gamma: float = 0.99, tau: float = 5e-3) -> None:
+                 gamma: float = 0.99, tau: float = 5e-3, weight_normalization: str = "buffer") -> None:
+        if weight_normalization not in ("buffer", "batch"):
+            raise ValueError(f"weight_normalization must be 'buffer' or 'batch', got {weight_normalization!r}")
         self.hyperparameters = {"obs_dim": obs_dim, "act_dim": act_dim, "hidden_sizes": tuple(hidden_sizes),
                                 "actor_lr": actor_lr, "critic_lr": critic_lr,
-                                "critic_weight_decay": critic_weight_decay, "gamma": gamma, "tau": tau}
+                                "critic_weight_decay": critic_weight_decay, "gamma": gamma, "tau": tau,
+                                "weight_normalization": weight_normalization}
         self.gamma = gamma
         self.tau = tau
+        self.weight_normalization = weight_normalization
         self.actor = Actor(obs_dim, act_dim, hidden_sizes)
         self.critic = Critic(obs_dim, act_dim, hidden_sizes)
         self.actor_target = _frozen_copy(self.actor)
@@ -62,7 +66,7 @@ class Agent:
     def from_config(cls, config: Config, obs_dim: int, act_dim: int) -> Agent:
         return cls(obs_dim, act_dim, hidden_sizes=config.hidden_sizes, actor_lr=config.actor_lr,
                    critic_lr=config.critic_lr, critic_weight_decay=config.critic_weight_decay,
-                   gamma=config.gamma, tau=config.tau)
+                   gamma=config.gamma, tau=config.tau, weight_normalization=config.weight_normalization)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The deterministic policy's action mu(obs), float32 in [-1, 1]."""
@@ -109,6 +113,8 @@ class Agent:
             target = reward + self.gamma * (1.0 - terminated) * self.critic_target(
                 next_obs, self.actor_target(next_obs))
         td_errors = target - self.critic(obs, act)
+        if self.weight_normalization == "batch":
+            weights = weights / weights.max()
         return (weights * td_errors.square()).mean(), td_errors
 
     def state_dict(self) -> dict[str, Any]:

@@ -22,6 +22,7 @@ __all__ = ["PRESETS", "Config", "ConfigError", "preset"]
 
 Algorithm = Literal["ddpg", "pe-ddpg"]
 NoiseKind = Literal["ou", "gaussian"]
+WeightNormalization = Literal["buffer", "batch"]
 
 
 class ConfigError(ValueError):
@@ -91,6 +92,13 @@ class Config:
     priority_eps: float = 1e-6
     """Added to |delta| so that no transition's priority is zero."""
 
+    weight_normalization: WeightNormalization = "buffer"
+    """How the importance weights (N P(i))^-beta are scaled to at most 1: ``buffer`` divides by their maximum over
+    the whole buffer (Schaul et al.; what the buffer returns), ``batch`` by the minibatch's maximum (the thesis's
+    Algorithm 1 can be read either way: its max_i may run over the minibatch). With the buffer's maximum, one
+    transition of tiny |delta| makes every other weight small; docs/reproduction.md shows what that does next to
+    the critic's weight decay."""
+
     noise: NoiseKind = "gaussian"
     """Exploration noise added to the policy's action: ``gaussian`` (independent per step) or ``ou`` (Ornstein-
     Uhlenbeck)."""
@@ -121,6 +129,7 @@ class Config:
     def __post_init__(self) -> None:
         _check_choice("algo", self.algo, Algorithm)
         _check_choice("noise", self.noise, NoiseKind)
+        _check_choice("weight_normalization", self.weight_normalization, WeightNormalization)
         for name in ("episodes", "batch_size", "buffer_size", "replay_period", "torch_threads",
                      "checkpoint_every", "keep_checkpoints"):
             _check_positive(name, getattr(self, name))
