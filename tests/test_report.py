@@ -38,8 +38,8 @@ def synthetic(tmp_path: Path, algo: str, offsets: list[float], slope: float, wal
 
 
 def test_tables_match_the_closed_form(tmp_path: Path) -> None:
-    ddpg = load_run_set(synthetic(tmp_path, "ddpg", [0.0, 10.0, -10.0], slope=1.0), BATCH)
-    pe = load_run_set(synthetic(tmp_path, "pe", [5.0, 5.0, 5.0], slope=2.0), BATCH)
+    ddpg = load_run_set(synthetic(tmp_path, "ddpg", [0.0, 10.0, -10.0], slope=1.0))
+    pe = load_run_set(synthetic(tmp_path, "pe", [5.0, 5.0, 5.0], slope=2.0))
     tables = interval_statistics({"ddpg": ddpg, "pe-ddpg": pe}, [(50, 100), (200, 300)])
     first = tables["mean_return"][0]
     # Episodes 51..100: the mean of e is 75.5; the seed offsets average to 0 (DDPG) and 5 (PE-DDPG).
@@ -50,9 +50,10 @@ def test_tables_match_the_closed_form(tmp_path: Path) -> None:
     # Pooled standard deviation over all 150 (seed, episode) values of DDPG's interval.
     values = np.concatenate([-1000 + np.arange(51, 101) + offset for offset in (0.0, 10.0, -10.0)])
     assert tables["std_return"][0]["ddpg"]["value"] == pytest.approx(np.std(values, ddof=1))
-    # td_abs_sum / batch_size = e: the per-episode total of minibatch means.
-    assert tables["td_total"][1]["ddpg"]["value"] == pytest.approx(250.5)
-    assert tables["td_std"][1]["pe-ddpg"]["value"] == pytest.approx(np.std(np.tile(np.arange(201, 301), 3), ddof=1))
+    # td_abs_sum = 64 e over episodes 201..300.
+    assert tables["td_total"][1]["ddpg"]["value"] == pytest.approx(64 * 250.5)
+    assert tables["td_std"][1]["pe-ddpg"]["value"] == pytest.approx(
+        np.std(64 * np.tile(np.arange(201, 301), 3), ddof=1))
 
 
 def test_bootstrap_interval_contains_the_estimate_and_collapses_without_spread() -> None:
@@ -71,8 +72,8 @@ def test_bootstrap_interval_contains_the_estimate_and_collapses_without_spread()
 
 
 def test_the_report_writes_every_file_beside_the_thesis_values(tmp_path: Path) -> None:
-    runs = {"ddpg": load_run_set(synthetic(tmp_path, "ddpg", [0.0, 1.0], slope=1.0, wall=0.6), BATCH),
-            "pe-ddpg": load_run_set(synthetic(tmp_path, "pe", [2.0, 3.0], slope=1.0, wall=0.66), BATCH)}
+    runs = {"ddpg": load_run_set(synthetic(tmp_path, "ddpg", [0.0, 1.0], slope=1.0, wall=0.6)),
+            "pe-ddpg": load_run_set(synthetic(tmp_path, "pe", [2.0, 3.0], slope=1.0, wall=0.66))}
     write_reproduction_report(tmp_path, runs, title="synthetic", command="pe-ddpg reproduce ...")
     for name in ("tables.md", "summary.json", "fig_5_2_return.png", "fig_5_3_td_error.png"):
         assert (tmp_path / name).stat().st_size > 0
@@ -87,7 +88,7 @@ def test_the_report_writes_every_file_beside_the_thesis_values(tmp_path: Path) -
 def test_runs_of_unequal_length_are_cut_to_the_shortest(tmp_path: Path) -> None:
     short = write_run(tmp_path / "short", np.zeros(3), np.zeros(3))
     long = write_run(tmp_path / "long", np.ones(5), np.ones(5))
-    runs = load_run_set({0: short, 1: long}, BATCH)
+    runs = load_run_set({0: short, 1: long})
     assert runs.returns.shape == (2, 3)
     # An interval past the end is reported as missing rather than computed from part of it.
     assert "ddpg" not in interval_statistics({"ddpg": runs}, [(50, 100)])["mean_return"][0]

@@ -93,8 +93,8 @@ def _reproduce(options: argparse.Namespace) -> int:
              for seed in range(options.seeds) for algo in algos]
     root = Path(options.out)
     run_study(specs, root, workers=options.workers, progress=False if options.quiet else None)
-    runs = {algo: load_run_set({s.config.seed: run_path(root, s.name) for s in specs if s.config.algo == algo},
-                               base.batch_size) for algo in algos}
+    runs = {algo: load_run_set({s.config.seed: run_path(root, s.name) for s in specs if s.config.algo == algo})
+            for algo in algos}
     write_reproduction_report(root, runs, title=f"Thesis Tables 5.3-5.6 recomputed, preset {options.preset}",
                               command=_command_line())
     print(f"tables in {root / 'tables.md'}, numbers in {root / 'summary.json'}, figures fig_5_*.png")
@@ -113,8 +113,8 @@ def _sweep(options: argparse.Namespace) -> int:
     root = Path(options.out)
     run_study(specs, root, workers=options.workers, progress=False if options.quiet else None)
     runs = {str(value): load_run_set({s.config.seed: run_path(root, s.name) for s in specs
-                                      if getattr(s.config, options.param) == value}, config.batch_size)
-            for value, config in configs.items()}
+                                      if getattr(s.config, options.param) == value})
+            for value in configs}
     write_sweep_report(root, options.param, runs, command=_command_line())
     print(f"results in {root / 'sweep.md'} and {root / f'fig_sweep_{options.param}.png'}")
     return 0

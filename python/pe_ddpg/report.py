@@ -8,8 +8,8 @@ The statistics (docs/reproduction.md explains the choices):
   the interval (equal to the mean over all episodes of all seeds in it);
 - Table 5.4, standard deviation of return: over all episodes of all seeds in
   the interval, pooled (it includes the spread across seeds and within runs);
-- Table 5.5, total |TD error|: per episode, the sum over its updates of the
-  minibatch's mean |TD error| (``td_abs_sum / batch_size``), averaged like 5.3;
+- Table 5.5, total |TD error|: per episode, the sum of |TD error| over every
+  transition its updates sampled (``td_abs_sum`` of episodes.csv), averaged like 5.3;
 - Table 5.6, standard deviation of that per-episode total, pooled like 5.4;
 - every cell carries a 95% percentile bootstrap interval over seeds (seeds
   resampled with replacement, 10,000 times), and so does the PE-DDPG minus
@@ -68,16 +68,16 @@ class RunSet:
             raise ValueError("a RunSet needs at least one run")
 
 
-def load_run_set(paths: dict[int, Path], batch_size: int) -> RunSet:
+def load_run_set(paths: dict[int, Path]) -> RunSet:
     """Read the episodes.csv of each seed's run folder; runs are cut to the shortest one."""
     tables = {seed: _read_csv(path / "episodes.csv") for seed, path in sorted(paths.items())}
     length = min(len(table["return"]) for table in tables.values())
     seeds = list(tables)
 
-    def matrix(column: str, scale: float = 1.0) -> np.ndarray:
-        return np.array([tables[seed][column][:length] for seed in seeds], dtype=float) * scale
+    def matrix(column: str) -> np.ndarray:
+        return np.array([tables[seed][column][:length] for seed in seeds], dtype=float)
 
-    return RunSet(seeds, matrix("return"), matrix("td_abs_sum", 1.0 / batch_size), matrix("wall_seconds"))
+    return RunSet(seeds, matrix("return"), matrix("td_abs_sum"), matrix("wall_seconds"))
 
 
 def _mean(values: np.ndarray) -> np.ndarray:
@@ -175,7 +175,7 @@ def write_reproduction_report(root: Path, runs: dict[str, RunSet], *, title: str
     _plot_curves(root / "fig_5_2_return.png", {ALGORITHM_NAMES[a]: r.returns for a, r in runs.items()},
                  "Return per episode (mean over seeds, 95% interval of the mean)", "return")
     _plot_curves(root / "fig_5_3_td_error.png", {ALGORITHM_NAMES[a]: r.td_totals for a, r in runs.items()},
-                 "Total |TD error| per episode (mean over seeds)", "sum over updates of mean |TD error|")
+                 "Total |TD error| per episode (mean over seeds)", "sum of |TD error| over the sampled transitions")
 
 
 def write_sweep_report(root: Path, param: str, runs: dict[str, RunSet], *, command: str = "") -> None:
