@@ -56,7 +56,8 @@ def one_line_error(code: int, err: str, expected_code: int, message: str) -> Non
     (["--set", "no_such_setting=1"], "known key"),
     (["--set", "gamma=high"], "cannot read 'high' as float"),
     (["--set", "tau=2"], "tau must be in [0.0, 1.0]"),
-    (["--seed", "-1"], "seed must be >= 0"),
+    (["--seed", "-1"], "seed must be in [0, 2**63)"),
+    (["--seed", str(2**63)], "seed must be in [0, 2**63)"),
     (["--set", "hidden_sizes=wide"], "cannot read 'wide'"),
     (["--set", "hidden_sizes=64"], "hidden_sizes needs two layer sizes"),
     (["--set", "max_episode_steps=0"], "max_episode_steps must be positive"),
@@ -276,6 +277,9 @@ def test_an_out_folder_the_system_refuses_is_one_line_with_exit_1(tmp_path: Path
                                                                                     "read 'big' as int"),
     (["sweep", "--out", "{tmp}/s", "--param", "batch_size", "--values", ""], "--values needs at least one value"),
     (["sweep", "--out", "{tmp}/s", "--param", "batch_size", "--values", "0"], "batch_size must be positive"),
+    (["sweep", "--out", "{tmp}/s", "--param", "seed", "--values", "1,2"], "--param seed: every value already runs"),
+    (["sweep", "--out", "{tmp}/s", "--param", "buffer-size", "--values", "10"], "batch_size (64) is larger than "
+                                                                                "buffer_size (10)"),
 ])
 def test_every_other_command_refuses_bad_input_in_one_line_and_changes_nothing(
         args: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -69,9 +69,9 @@ def test_free_actors_far_ahead_of_the_learner_count_as_outrunning_it() -> None:
 @pytest.mark.parametrize(("changes", "message"), [
     ({"actors": 0}, "actors must be positive"),
     ({"actors": 2, "shards": 0}, "shards must be positive"),
-    ({"shards": 2}, "shards only apply with actors"),
-    ({"ray_address": "auto"}, "ray_address only apply with actors"),
-    ({"strict_ratio": 100.0}, "strict_ratio only apply with actors"),
+    ({"shards": 2}, "shards: only for a distributed run"),
+    ({"ray_address": "auto"}, "ray_address: only for a distributed run"),
+    ({"strict_ratio": 100.0}, "strict_ratio: only for a distributed run"),
     ({"actors": 2, "strict_ratio": 10.0}, "strict_ratio must be at least chunk_size (50)"),
     ({"actors": 2, "shards": 5, "buffer_size": 4, "batch_size": 4}, "shards (5) is larger than buffer_size (4)"),
     ({"actors": 2, "chunk_size": 0}, "chunk_size must be positive"),

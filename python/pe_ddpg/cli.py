@@ -145,22 +145,25 @@ def _sweep(options: argparse.Namespace) -> int:
     from .study import RunSpec, run_path, run_study
 
     base = _study_config(options).replace(algo="pe-ddpg")
-    if options.param.replace("-", "_") not in Config.field_docs():
+    param = options.param.replace("-", "_")
+    if param not in Config.field_docs():
         raise ConfigError(f"--param: unknown setting {options.param!r} (pe-ddpg train --list-settings lists them)")
-    values = [Config.parse_setting(f"{options.param}={text}", "--values")[1]
+    if param == "seed":
+        raise ConfigError("--param seed: every value already runs seeds 0 .. --seeds - 1; sweep another setting")
+    values = [Config.parse_setting(f"{param}={text}", "--values")[1]
               for text in _list(options.values, "--values")]
     root = Path(options.out)
     require_folder_path(root)
-    configs = {value: base.replace(**{options.param: value}) for value in values}
-    specs = [RunSpec(f"{options.param}={value}-seed{seed:02d}", config.replace(seed=seed))
+    configs = {value: base.replace(**{param: value}) for value in values}
+    specs = [RunSpec(f"{param}={value}-seed{seed:02d}", config.replace(seed=seed))
              for value, config in configs.items() for seed in range(options.seeds)]
     run_study(specs, root, workers=options.workers, progress=False if options.quiet else None,
               ray_address=options.ray_address)
     runs = {str(value): load_run_set({s.config.seed: run_path(root, s.name) for s in specs
-                                      if getattr(s.config, options.param) == value})
+                                      if getattr(s.config, param) == value})
             for value in configs}
-    write_sweep_report(root, options.param, runs, command=_command_line())
-    print(f"results in {root / 'sweep.md'} and {root / f'fig_sweep_{options.param}.png'}")
+    write_sweep_report(root, param, runs, command=_command_line())
+    print(f"results in {root / 'sweep.md'} and {root / f'fig_sweep_{param}.png'}")
     return 0
 
 

@@ -258,8 +258,8 @@ class Config:
                               "the first transition is stored after n_step steps")
         if self.batch_size > self.buffer_size:
             raise ConfigError(f"batch_size ({self.batch_size}) is larger than buffer_size ({self.buffer_size})")
-        if self.seed < 0:
-            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        if not 0 <= self.seed < 2**63:  # torch.manual_seed takes a 64-bit signed integer
+            raise ConfigError(f"seed must be in [0, 2**63), got {self.seed}")
         self._check_distributed()
 
     def _check_distributed(self) -> None:
@@ -275,7 +275,7 @@ class Config:
             changed = [name for name in ("shards", "ray_address", "strict_ratio")
                        if getattr(self, name) != getattr(Config, name)]
             if changed:
-                raise ConfigError(f"{', '.join(changed)} only apply with actors (the distributed run); set actors too")
+                raise ConfigError(f"{', '.join(changed)}: only for a distributed run; set actors too")
             return
         _check_positive("actors", self.actors)
         if self.prioritized and self.prioritization == "rank":
