@@ -8,14 +8,15 @@ Four parts, each on a local Ray cluster of this machine started for it (loopback
    exact cross-shard sampling, one call per shard), beside the in-process buffer's add(1) and sample(B).
    Rounds are interleaved; medians.
 2. ``collection``: Pendulum-v1 waiting 5 ms in every step (bench/slow_plant.py: a 200 Hz plant; the wait is
-   a sleep, no CPU), ``--actors 1, 2, 4, 8, 16`` with the default settings (the learner runs meanwhile,
-   the actors never wait): environment steps per second after every actor has started. Bar: at least
+   a sleep, no CPU), ``--actors 1, 2, 4, 8, 16`` with --free-actors (the learner runs meanwhile, the actors
+   never wait): environment steps per second after every actor has started. Bar: at least
    0.8 x N x the one-actor rate up to 8 actors.
 3. ``learner``: learner updates per second from shards holding 20,000 transitions, with and without
    prefetching, against the single-process loop's updates per second (its episodes' wall time, one update
    per step); default preset (400-300 networks, batch 256). Bar: with prefetching at least 0.9x.
-4. ``learning``: the default preset on Pendulum-v1, the single-process loop against 2 actors (as they come,
-   and with --strict-ratio 1000), 3 seeds: mean return against wall time and against environment steps.
+4. ``learning``: the default preset on Pendulum-v1, the single-process loop against 2 actors (with the
+   default ratio_tolerance of 1000 transitions and with --free-actors), 3 seeds: mean return against wall
+   time and against environment steps.
 
     python bench/distributed_bench.py [--parts hops,collection,learner,learning] [--quick] [--out bench/results]
 
@@ -243,8 +244,9 @@ def measure_collection(options: argparse.Namespace) -> dict[str, Any]:
             # moment every actor has finished an episode and the learner runs, for a while; then the callback
             # ends the run.
             clock = CollectionClock(actors, seconds=3.0 if options.quick else 10.0)
+            # Free actors: what the actors can collect, not what one learner on 2 cores can use.
             config = preset("default", env_id="slow_plant:PeDdpgBench/SlowPendulum-v1", actors=actors,
-                            episodes=10**6, checkpoint_every=10**6)
+                            ratio_tolerance=None, episodes=10**6, checkpoint_every=10**6)
             with tempfile.TemporaryDirectory() as folder, contextlib.suppress(CollectionClock.MeasuredError):
                 train(config, out=Path(folder) / "run", progress=False, on_episode=clock)
             rates[str(actors)] = clock.rate()
@@ -344,8 +346,8 @@ def measure_learning(options: argparse.Namespace) -> dict[str, Any]:
 
     episodes = 3 if options.quick else options.episodes
     seeds = [0] if options.quick else [int(seed) for seed in options.seeds.split(",")]
-    contenders = {"single process": {}, "2 actors": {"actors": 2},
-                  "2 actors, --strict-ratio 1000": {"actors": 2, "strict_ratio": 1000.0}}
+    contenders = {"single process": {}, "2 actors (ratio tolerance 1000, the default)": {"actors": 2},
+                  "2 free actors (--free-actors)": {"actors": 2, "ratio_tolerance": None}}
     earlier = Path(options.out) / "distributed_learning.json"
     kept = json.loads(earlier.read_text()) if earlier.exists() else {}
     curves: dict[str, list[dict[str, Any]]] = {

@@ -212,6 +212,23 @@ def test_resume_and_evaluate_skip_a_corrupt_newest_checkpoint_with_one_line(
     assert snapshot(run) == before
 
 
+def test_a_resume_past_a_corrupt_checkpoint_keeps_intact_ones_in_rotation(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from pe_ddpg.checkpoint import read_checkpoint
+
+    run = tmp_path / "run"
+    assert run_cli(["train", "--episodes", "3", "--out", str(run), *TINY], capsys)[0] == 0
+    _corrupt(run / "checkpoints" / "episode-000003" / "buffer.bin")
+    # Resumed from episode 2, the run redoes episode 3 without a checkpoint there and writes one at 4. The corrupt
+    # checkpoint of the abandoned episode 3 must not count as one of the two kept, or episode 2's would go.
+    code, _, err = run_cli(["train", "--episodes", "4", "--out", str(run), "--resume", *TINY,
+                            "--set", "checkpoint_every=2"], capsys)
+    assert code == 0 and "using episode-000002" in err
+    kept = sorted(path.name for path in (run / "checkpoints").iterdir())
+    assert kept == ["episode-000002", "episode-000004"]
+    assert [read_checkpoint(run / "checkpoints" / name).episodes_done for name in kept] == [2, 4]
+
+
 def test_a_refused_resume_changes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     run = tmp_path / "run"
     assert run_cli(["train", "--algo", "ddpg", "--episodes", "2", "--out", str(run), *TINY], capsys)[0] == 0

@@ -35,9 +35,9 @@ from pe_ddpg.distributed.shard import Chunk, ReplayShard
 from ray_processes import descendants
 from test_buffer_distribution import grouped_chisquare
 
-# Small networks, short episodes, the replay ratio held (--strict-ratio): seconds per run.
+# Small networks, short episodes, the replay ratio held (ratio_tolerance): seconds per run.
 FAST: dict[str, Any] = {"hidden_sizes": (32, 32), "max_episode_steps": 50, "batch_size": 32, "learning_starts": 100,
-                        "random_steps": 100, "actors": 2, "shards": 2, "chunk_size": 25, "strict_ratio": 100.0,
+                        "random_steps": 100, "actors": 2, "shards": 2, "chunk_size": 25, "ratio_tolerance": 100.0,
                         "remote_timeout": 45.0, "checkpoint_every": 2}
 
 
@@ -176,7 +176,7 @@ def test_two_actors_and_two_shards_learn_and_write_episodes_and_checkpoints(tmp_
     assert {int(r["actor"]) for r in table} == {0, 1}
     updates = [int(r["updates"]) for r in table]
     assert updates == sorted(updates) and updates[-1] > 500
-    # Held near the single-process loop's ratio (32 samples per insert) by --strict-ratio's 100 transitions.
+    # Held near the single-process loop's ratio (32 samples per insert) by a ratio_tolerance of 100 transitions.
     assert 32.0 * (1 - 100 / 900) <= result.metrics["samples_per_insert"] <= 32.0
     returns = [float(r["return"]) for r in table]
     assert np.mean(returns[:5]) < -5 and np.mean(returns[-5:]) > -2.5, returns

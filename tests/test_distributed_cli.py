@@ -71,8 +71,10 @@ def test_free_actors_far_ahead_of_the_learner_count_as_outrunning_it() -> None:
     ({"actors": 2, "shards": 0}, "shards must be positive"),
     ({"shards": 2}, "shards: only for a distributed run"),
     ({"ray_address": "auto"}, "ray_address: only for a distributed run"),
-    ({"strict_ratio": 100.0}, "strict_ratio: only for a distributed run"),
-    ({"actors": 2, "strict_ratio": 10.0}, "strict_ratio must be at least chunk_size (50)"),
+    ({"ratio_tolerance": 100.0}, "ratio_tolerance: only for a distributed run"),
+    ({"ratio_tolerance": None}, "ratio_tolerance: only for a distributed run"),
+    ({"actors": 2, "ratio_tolerance": 10.0}, "ratio_tolerance must be at least chunk_size (50)"),
+    ({"actors": 2, "chunk_size": 2000}, "ratio_tolerance must be at least chunk_size (2000)"),
     ({"actors": 2, "shards": 5, "buffer_size": 4, "batch_size": 4}, "shards (5) is larger than buffer_size (4)"),
     ({"actors": 2, "chunk_size": 0}, "chunk_size must be positive"),
     ({"actors": 2, "samples_per_insert": -1.0}, "samples_per_insert must be positive"),
@@ -98,12 +100,19 @@ def test_the_options_reach_the_config() -> None:
     from pe_ddpg.cli import _parser, config_from_options
 
     options = _parser().parse_args(["train", "--actors", "3", "--shards", "2", "--ray-address", "auto",
-                                    "--strict-ratio", "500", "--set", "device=cpu"])
+                                    "--ratio-tolerance", "500", "--set", "device=cpu"])
     config = config_from_options(options)
-    assert (config.actors, config.shards, config.ray_address, config.strict_ratio) == (3, 2, "auto", 500.0)
+    assert (config.actors, config.shards, config.ray_address, config.ratio_tolerance) == (3, 2, "auto", 500.0)
     assert config_from_options(_parser().parse_args(["train"])).actors is None
+    # The default holds the replay ratio; --free-actors lets the actors run as in Ape-X.
+    assert config_from_options(_parser().parse_args(["train", "--actors", "2"])).ratio_tolerance == 1000.0
+    assert config_from_options(_parser().parse_args(["train", "--actors", "2", "--free-actors"])).ratio_tolerance \
+        is None
+    with pytest.raises(SystemExit):  # one or the other
+        _parser().parse_args(["train", "--actors", "2", "--free-actors", "--ratio-tolerance", "500"])
     assert Config.parse_setting("actors=none") == ("actors", None)
-    assert Config.parse_setting("strict_ratio=1e3") == ("strict_ratio", 1000.0)
+    assert Config.parse_setting("ratio_tolerance=1e3") == ("ratio_tolerance", 1000.0)
+    assert Config.parse_setting("ratio_tolerance=none") == ("ratio_tolerance", None)
     assert Config.parse_setting("ray_address=ray://head:10001") == ("ray_address", "ray://head:10001")
 
 

@@ -47,7 +47,7 @@ from .buffers import (
 )
 from .config import Config
 
-__all__ = ["Checkpoint", "CheckpointError", "latest_checkpoint", "read_agent_state", "read_checkpoint",
+__all__ = ["Checkpoint", "CheckpointError", "discard_after", "latest_checkpoint", "read_agent_state", "read_checkpoint",
            "read_newest_intact", "shard_file", "write_checkpoint"]
 
 FORMAT_VERSION = 1
@@ -195,6 +195,18 @@ def read_agent_state(path: Path) -> tuple[Config, dict[str, Any]]:
     if found is None:
         raise CheckpointError(f"{path} is neither a checkpoint nor a run folder with checkpoints")
     return found
+
+
+def discard_after(folder: Path, episodes_done: int) -> None:
+    """Delete the checkpoints in ``folder`` written after episode ``episodes_done``: a run resumed from there redoes
+    those episodes, so they belong to a history it abandoned (and, being newer than the newest intact one, are
+    corrupt). Left in place they would count as the newest in the rotation and push out intact ones."""
+    if not folder.is_dir():
+        return
+    for path in folder.iterdir():
+        match = _NAME.match(path.name)
+        if match and int(match.group(1)) > episodes_done:
+            shutil.rmtree(path, ignore_errors=True)
 
 
 def _read_agent_state(path: Path) -> tuple[Config, dict[str, Any]]:

@@ -62,9 +62,11 @@ def config_from_options(options: argparse.Namespace) -> Config:
     changes: dict[str, Any] = {}
     for name, option in (("algo", "algo"), ("env_id", "env"), ("episodes", "episodes"), ("seed", "seed"),
                          ("actors", "actors"), ("shards", "shards"), ("ray_address", "ray_address"),
-                         ("strict_ratio", "strict_ratio")):
+                         ("ratio_tolerance", "ratio_tolerance")):
         if getattr(options, option, None) is not None:
             changes[name] = getattr(options, option)
+    if getattr(options, "free_actors", False):
+        changes["ratio_tolerance"] = None
     if getattr(options, "tensorboard", False):
         changes["tensorboard"] = True
     for assignment in options.set or ():
@@ -264,8 +266,13 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--ray-address", metavar="ADDR",
                        help="with --actors: join this Ray cluster ('auto', host:port, ray://host:port) instead of "
                             "starting a local one for the run")
-    train.add_argument("--strict-ratio", type=float, metavar="TOL",
-                       help="with --actors: actors wait too when more than TOL transitions ahead of the learner")
+    pacing = train.add_mutually_exclusive_group()
+    pacing.add_argument("--ratio-tolerance", type=float, metavar="TOL",
+                        help="with --actors: actors wait while more than TOL transitions ahead of the learner's "
+                             "replay ratio (default: 1000)")
+    pacing.add_argument("--free-actors", action="store_true",
+                        help="with --actors: actors never wait, as in Ape-X (for a plant that cannot pause; a fast "
+                             "simulator then outruns the learner)")
     train.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars (<out>/tensorboard)")
     train.add_argument("--quiet", action="store_true", help="no progress line")
     train.add_argument("--list-settings", action="store_true", help="list every setting with its default")

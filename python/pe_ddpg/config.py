@@ -39,7 +39,7 @@ PRIORITIZATION_SETTINGS = ("prioritization", "alpha", "priority_eps", "weight_no
 TD3_SETTINGS = ("policy_delay", "target_noise", "target_noise_clip")
 # Settings that only a distributed run (actors set) reads.
 DISTRIBUTED_SETTINGS = ("shards", "ray_address", "weight_sync_every", "chunk_size", "samples_per_insert",
-                        "strict_ratio", "learner_prefetch", "actor_noise_spread", "remote_timeout")
+                        "ratio_tolerance", "learner_prefetch", "actor_noise_spread", "remote_timeout")
 
 
 class ConfigError(ValueError):
@@ -200,10 +200,12 @@ class Config:
     learner waits whenever it would sample more); None is the single-process loop's ratio, batch_size /
     replay_period."""
 
-    strict_ratio: float | None = None
-    """With actors: None lets the actors run freely, as in Ape-X (only the learner waits); a number makes the actors
-    wait too while they are more than this many transitions ahead of what the learner has sampled at
-    samples_per_insert, which holds the ratio fixed. At least chunk_size."""
+    ratio_tolerance: float | None = 1000.0
+    """With actors: the actors wait while they are more than this many transitions ahead of what the learner has
+    sampled at samples_per_insert, which holds the replay ratio near the single-process loop's (Acme's choice; 1000
+    learns Pendulum-v1 as that loop does, bench/results/distributed.md). At least chunk_size. None (--free-actors):
+    the actors never wait, as in Ape-X, for a plant whose control loop cannot pause; on a fast simulator they then
+    outrun the learner, which does a fraction of the updates per step."""
 
     learner_prefetch: int = 8
     """With actors: batches a thread of the learner draws ahead, in one call per shard, so that the remote hop
@@ -272,7 +274,7 @@ class Config:
         if self.samples_per_insert is not None:
             _check_positive("samples_per_insert", self.samples_per_insert)
         if self.actors is None:
-            changed = [name for name in ("shards", "ray_address", "strict_ratio")
+            changed = [name for name in ("shards", "ray_address", "ratio_tolerance")
                        if getattr(self, name) != getattr(Config, name)]
             if changed:
                 raise ConfigError(f"{', '.join(changed)}: only for a distributed run; set actors too")
@@ -287,11 +289,11 @@ class Config:
                               "budget is its episodes, over all actors")
         if self.shards > self.buffer_size:
             raise ConfigError(f"shards ({self.shards}) is larger than buffer_size ({self.buffer_size})")
-        if self.strict_ratio is not None and not (math.isfinite(self.strict_ratio)
-                                                  and self.strict_ratio >= self.chunk_size):
-            raise ConfigError(f"strict_ratio must be at least chunk_size ({self.chunk_size}) transitions, "
-                              f"got {self.strict_ratio!r}: actors send whole chunks, so a smaller tolerance "
-                              "would block them for good")
+        if self.ratio_tolerance is not None and not (math.isfinite(self.ratio_tolerance)
+                                                     and self.ratio_tolerance >= self.chunk_size):
+            raise ConfigError(f"ratio_tolerance must be at least chunk_size ({self.chunk_size}) transitions, "
+                              f"got {self.ratio_tolerance!r}: actors send whole chunks, so a smaller tolerance "
+                              "would block them for good (None: actors never wait)")
         if self.ray_address is not None and not self.ray_address.strip():
             raise ConfigError("ray_address must not be empty (None starts a local cluster)")
 

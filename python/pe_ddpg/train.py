@@ -36,7 +36,7 @@ __all__ = ["TrainResult", "make_buffer", "require_compatible", "torch_settings",
 # they change how long the run goes on, what it writes, or where and how fast
 # it computes, not what it has computed up to the checkpoint.
 RESUMABLE_CHANGES = frozenset({"episodes", "steps", *OUTPUT_SETTINGS, "device", "actors", "ray_address",
-                               "weight_sync_every", "chunk_size", "strict_ratio", "learner_prefetch",
+                               "weight_sync_every", "chunk_size", "ratio_tolerance", "learner_prefetch",
                                "remote_timeout"})
 
 

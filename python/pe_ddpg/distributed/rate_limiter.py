@@ -2,12 +2,12 @@
 
 Reverb's limiter tracks ``error = (inserts - min_size) * samples_per_insert -
 samples`` and blocks sampling while the error is too low and inserting while it
-is too high. Here, as in Ape-X, the actors by default never wait (a plant's
-control loop runs at its own rate): only the learner does, below the minimum
-size and whenever one more batch would take it past the ratio, so a slow data
-stream is never overfitted. With a tolerance the actors wait too, while they
-are more than ``tolerance`` transitions ahead (Reverb's ``error_buffer`` is
-this tolerance times samples_per_insert).
+is too high. Here the learner waits below the minimum size and whenever one
+more batch would take it past the ratio, so a slow data stream is never
+overfitted; the actors wait while they are more than ``tolerance`` transitions
+ahead (Reverb's ``error_buffer`` is this tolerance times samples_per_insert).
+Without a tolerance the actors never wait, as in Ape-X (a plant's control loop
+runs at its own rate).
 
 Plain bookkeeping: the driver, which both launches the actors' work and runs
 the learner, consults it; nothing here waits or talks to Ray.

@@ -146,7 +146,7 @@ class _Run:
         self.last_checkpoint = checkpoint.path if checkpoint is not None else None
         self.limiter = SampleToInsertRatio(
             config.samples_per_insert or config.batch_size / config.replay_period, max(config.learning_starts, 1),
-            config.strict_ratio, inserts=counters.get("inserts", 0), samples=counters.get("samples", 0))
+            config.ratio_tolerance, inserts=counters.get("inserts", 0), samples=counters.get("samples", 0))
         sampling_rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(LEARNER_STREAM,)))
         if "learner" in rng_states:
             sampling_rng.bit_generator.state = rng_states["learner"]
@@ -217,8 +217,9 @@ class _Run:
         achieved, target = self.limiter.achieved(), self.limiter.samples_per_insert
         if self.limiter.outrun():
             _log.warning("the actors outran the learner: %d updates for %d transitions, %.3g samples per inserted "
-                         "transition against the target %g; on a fast simulator, --strict-ratio holds the target "
-                         "(docs/distributed.md)", self.learner.updates, self.limiter.inserts, achieved, target)
+                         "transition against the target %g; on a fast simulator, a ratio_tolerance (the default, "
+                         "without --free-actors) holds the target (docs/distributed.md)", self.learner.updates,
+                         self.limiter.inserts, achieved, target)
 
     def stop(self) -> None:
         """End the learner's thread, and every actor and shard of the run (on a cluster it joined, they would
