@@ -177,3 +177,16 @@ def _episodes(run: Path) -> int:
             return len(list(csv.DictReader(handle)))
     except FileNotFoundError:
         return 0
+
+
+def test_config_files_of_earlier_versions_with_strict_ratio_still_load() -> None:
+    # Before ratio_tolerance, strict_ratio (None: free actors) was written into every config.json and checkpoint;
+    # results/ holds such runs, and a study must still see them as finished.
+    old = Config().to_dict()
+    old.pop("ratio_tolerance")
+    single = Config.from_dict({**old, "strict_ratio": None})
+    assert single == Config()
+    assert single.computes_the_same_as(Config())
+    free = Config.from_dict({**old, "actors": 2, "strict_ratio": None})
+    held = Config.from_dict({**old, "actors": 2, "strict_ratio": 500.0})
+    assert (free.ratio_tolerance, held.ratio_tolerance) == (None, 500.0)

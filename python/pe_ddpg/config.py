@@ -348,8 +348,15 @@ class Config:
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> Config:
-        """The inverse of to_dict (JSON turns tuples into lists; this turns them back)."""
+        """The inverse of to_dict (JSON turns tuples into lists; this turns them back), reading the config.json and
+        checkpoints of earlier versions too."""
         values = dict(values)
+        # strict_ratio (until 2026-12-15, None by default: free actors) is ratio_tolerance, whose default is a
+        # tolerance; a single-process run never read it, so there it takes the new default.
+        if "strict_ratio" in values:
+            strict_ratio = values.pop("strict_ratio")
+            if values.get("actors") is not None:
+                values["ratio_tolerance"] = strict_ratio
         if "hidden_sizes" in values:
             values["hidden_sizes"] = tuple(values["hidden_sizes"])
         return cls().replace(**values)
