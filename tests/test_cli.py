@@ -68,6 +68,8 @@ def one_line_error(code: int, err: str, expected_code: int, message: str) -> Non
     (["--set", "checkpoint_every=0"], "checkpoint_every must be positive"),
     (["--set", "random_steps=-1"], "random_steps and learning_starts must be >= 0"),
     (["--set", "seed"], "expects key=value"),
+    (["--free-actors"], "--free-actors: only with --actors"),
+    (["--ratio-tolerance", "1000", "--shards", "1"], "--shards, --ratio-tolerance: only with --actors"),
 ])
 def test_bad_arguments_exit_with_one_line(args: list[str], message: str, tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
@@ -225,8 +227,8 @@ def test_a_resume_past_a_corrupt_checkpoint_keeps_intact_ones_in_rotation(
                             "--set", "checkpoint_every=2"], capsys)
     assert code == 0 and "using episode-000002" in err
     kept = sorted(path.name for path in (run / "checkpoints").iterdir())
-    assert kept == ["episode-000002", "episode-000004"]
-    assert [read_checkpoint(run / "checkpoints" / name).episodes_done for name in kept] == [2, 4]
+    assert kept == ["episode-000002", "episode-000004", "skipped-episode-000003"]
+    assert [read_checkpoint(run / "checkpoints" / name).episodes_done for name in kept[:2]] == [2, 4]
 
 
 def test_a_refused_resume_changes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -165,6 +165,15 @@ def test_split_positions_lays_the_shards_end_to_end() -> None:
 
 # ---------------------------------------------------------------- runs
 
+def test_a_prefetching_learner_keeps_up_with_actors_held_closer_than_its_prefetch(tmp_path: Path) -> None:
+    # 8 batches of 32 at 0.25 samples per insert need a lead of 896 transitions, the tolerance allows 100: the
+    # learner draws what fits (this run spun without an update or an episode when it waited for all 8).
+    config = preset("default", **{**FAST, "episodes": 10, "samples_per_insert": 0.25, "learner_prefetch": 8})
+    result = train(config, out=tmp_path / "run", progress=False)
+    assert len(result.episodes) == 10 and result.metrics["updates"] > 0
+    assert result.metrics["samples_per_insert"] <= 0.25
+
+
 def test_two_actors_and_two_shards_learn_and_write_episodes_and_checkpoints(tmp_path: Path) -> None:
     # Target: a random policy scores about -17 an episode, mu(s) = s scores 0; 40 episodes (1000 steps) learn it.
     config = preset("default", **{**FAST, "env_id": "toy_envs:PeDdpgTest/Target-v0", "episodes": 40,

@@ -54,6 +54,22 @@ def test_a_tolerance_makes_the_actors_wait_when_they_run_ahead() -> None:
         SampleToInsertRatio(0.0, 5)
 
 
+def test_the_learner_may_draw_as_many_batches_as_fit_and_agrees_with_can_sample() -> None:
+    # A learner prefetching 8 batches of 256 at 1 sample per insert needs a lead of 1,792 transitions for all 8;
+    # actors held to 1000 never build it, so it must draw what fits rather than wait for all 8.
+    limiter = SampleToInsertRatio(samples_per_insert=1.0, min_size=100, tolerance=1000.0, inserts=1100)
+    assert limiter.lead() == 1000.0 and not limiter.can_insert(1)
+    assert limiter.batches_allowed(256, most=8) == 4
+    assert limiter.batches_allowed(256, pending=3 * 256, most=8) == 1
+    assert limiter.batches_allowed(256, pending=4 * 256, most=8) == 0
+    assert SampleToInsertRatio(1.0, 100, inserts=99).batches_allowed(1, most=8) == 0  # below min_size
+    for samples in range(0, 1200, 37):
+        limiter.samples = samples
+        for pending in (0, 100, 300):
+            allowed = limiter.batches_allowed(64, pending, most=50)
+            assert allowed == sum(limiter.can_sample(pending + k * 64) for k in range(50))
+
+
 def test_free_actors_far_ahead_of_the_learner_count_as_outrunning_it() -> None:
     limiter = SampleToInsertRatio(samples_per_insert=256.0, min_size=1000)
     limiter.inserts = 500

@@ -47,11 +47,12 @@ from .buffers import (
 )
 from .config import Config
 
-__all__ = ["Checkpoint", "CheckpointError", "discard_after", "latest_checkpoint", "read_agent_state", "read_checkpoint",
-           "read_newest_intact", "shard_file", "write_checkpoint"]
+__all__ = ["Checkpoint", "CheckpointError", "latest_checkpoint", "read_agent_state", "read_checkpoint",
+           "read_newest_intact", "set_aside_after", "shard_file", "write_checkpoint"]
 
 FORMAT_VERSION = 1
 _NAME = re.compile(r"^episode-(\d{6,})$")
+_SKIPPED_PREFIX = "skipped-"
 _TEMPORARY_PREFIX = ".partial-"
 _log = logging.getLogger("pe_ddpg")
 _Read = TypeVar("_Read")
@@ -197,16 +198,19 @@ def read_agent_state(path: Path) -> tuple[Config, dict[str, Any]]:
     return found
 
 
-def discard_after(folder: Path, episodes_done: int) -> None:
-    """Delete the checkpoints in ``folder`` written after episode ``episodes_done``: a run resumed from there redoes
-    those episodes, so they belong to a history it abandoned (and, being newer than the newest intact one, are
-    corrupt). Left in place they would count as the newest in the rotation and push out intact ones."""
+def set_aside_after(folder: Path, episodes_done: int) -> None:
+    """Rename the checkpoints in ``folder`` written after episode ``episodes_done`` to ``skipped-episode-N``: a run
+    resumed from there redoes those episodes, and they were skipped as unreadable (a newer one would have been
+    resumed). Left in place they would count as the newest in the rotation and push out intact ones; renamed,
+    they are out of it and still there to look at."""
     if not folder.is_dir():
         return
     for path in folder.iterdir():
         match = _NAME.match(path.name)
         if match and int(match.group(1)) > episodes_done:
-            shutil.rmtree(path, ignore_errors=True)
+            aside = path.with_name(f"{_SKIPPED_PREFIX}{path.name}")
+            shutil.rmtree(aside, ignore_errors=True)
+            path.rename(aside)
 
 
 def _read_agent_state(path: Path) -> tuple[Config, dict[str, Any]]:

@@ -72,6 +72,12 @@ def config_from_options(options: argparse.Namespace) -> Config:
     for assignment in options.set or ():
         key, value = Config.parse_setting(assignment)
         changes[key] = value
+    if changes.get("actors") is None:  # a distributed option given alone would otherwise pass as the default
+        given = [flag for flag, option in (("--shards", "shards"), ("--ray-address", "ray_address"),
+                                           ("--ratio-tolerance", "ratio_tolerance"), ("--free-actors", "free_actors"))
+                 if getattr(options, option, None) not in (None, False)]
+        if given:
+            raise ConfigError(f"{', '.join(given)}: only with --actors (the distributed run)")
     return preset(options.preset, **changes)
 
 

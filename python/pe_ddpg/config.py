@@ -293,7 +293,8 @@ class Config:
                                                      and self.ratio_tolerance >= self.chunk_size):
             raise ConfigError(f"ratio_tolerance must be at least chunk_size ({self.chunk_size}) transitions, "
                               f"got {self.ratio_tolerance!r}: actors send whole chunks, so a smaller tolerance "
-                              "would block them for good (None: actors never wait)")
+                              "would block them for good; raise ratio_tolerance (--ratio-tolerance), or let the "
+                              "actors run freely (--free-actors)")
         if self.ray_address is not None and not self.ray_address.strip():
             raise ConfigError("ray_address must not be empty (None starts a local cluster)")
 

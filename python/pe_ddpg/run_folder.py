@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ._files import atomic_write
-from .checkpoint import discard_after
+from .checkpoint import set_aside_after
 from .config import Config, ConfigError
 
 __all__ = ["DISTRIBUTED_COLUMNS", "EPISODE_COLUMNS", "RunFolder", "default_run_path", "episode_columns",
@@ -53,7 +53,7 @@ class RunFolder:
     @classmethod
     def create(cls, path: Path, config: Config, *, resume: bool, episodes_done: int = 0) -> RunFolder:
         """The run folder at ``path``, with config.json written; on resume, episodes.csv cut to ``episodes_done``
-        and the checkpoints after it removed.
+        and the checkpoints after it set aside.
 
         Everything that can refuse is checked before anything is written.
         """
@@ -76,7 +76,7 @@ class RunFolder:
             atomic_write(path / "config.json", lambda handle: handle.write(config_text))
             folder._rewrite(rows[:episodes_done])
             if resume:
-                discard_after(folder.checkpoints, episodes_done)
+                set_aside_after(folder.checkpoints, episodes_done)
         except BaseException:
             folder.discard()
             raise

@@ -388,9 +388,11 @@ class Learner:
         """Batches, if the shards can give them and the rate limiter allows them beyond ``pending`` batches drawn
         and not yet used; none otherwise."""
         self.replay.check()
-        if not self.limiter.can_sample((pending + self._per_request - 1) * self.replay.batch_size):
+        batch_size = self.replay.batch_size
+        count = self.limiter.batches_allowed(batch_size, pending * batch_size, most=self._per_request)
+        if count == 0:
             return []
-        request = self.replay.request(self._per_request)
+        request = self.replay.request(count)
         return (self.replay.collect(request, self.beta) or []) if request is not None else []
 
     def _prefetch(self) -> None:

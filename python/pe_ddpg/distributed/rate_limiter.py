@@ -48,6 +48,16 @@ class SampleToInsertRatio:
         beyond = self.inserts - self.min_size
         return beyond >= 0 and self.samples + pending <= beyond * self.samples_per_insert
 
+    def batches_allowed(self, batch_size: int, pending: int = 0, most: int = 1) -> int:
+        """How many batches of ``batch_size`` the learner may draw now, up to ``most``, beyond ``pending`` samples
+        drawn ahead: each must pass can_sample. Drawing fewer than ``most`` when only those fit keeps a learner that
+        prefetches from waiting for a lead that actors held by a tolerance never build."""
+        beyond = self.inserts - self.min_size
+        if beyond < 0:
+            return 0
+        room = beyond * self.samples_per_insert - self.samples - pending
+        return 0 if room < 0 else min(most, int(room // batch_size) + 1)
+
     def can_insert(self, count: int, in_flight: int = 0) -> bool:
         """Whether actors may collect ``count`` more transitions while ``in_flight`` are collected already."""
         if self.tolerance is None:
