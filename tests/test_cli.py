@@ -231,6 +231,19 @@ def test_a_resume_past_a_corrupt_checkpoint_keeps_intact_ones_in_rotation(
     assert [read_checkpoint(run / "checkpoints" / name).episodes_done for name in kept[:2]] == [2, 4]
 
 
+@pytest.mark.parametrize("damage", ["garbage,,,\n", "1,2\n", "1,2,3,4,5,6,7,8,9,10,11\n"])
+def test_a_damaged_episodes_csv_is_one_line_naming_the_line_and_changes_nothing(
+        damage: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    assert run_cli(["train", "--episodes", "2", "--out", str(run), *TINY], capsys)[0] == 0
+    with (run / "episodes.csv").open("a") as handle:
+        handle.write(damage)
+    before = snapshot(run)
+    code, _, err = run_cli(["train", "--episodes", "3", "--out", str(run), "--resume", *TINY], capsys)
+    one_line_error(code, err, 2, "episodes.csv, line 4: not a row of 10 numbers")
+    assert snapshot(run) == before
+
+
 def test_a_refused_resume_changes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     run = tmp_path / "run"
     assert run_cli(["train", "--algo", "ddpg", "--episodes", "2", "--out", str(run), *TINY], capsys)[0] == 0
@@ -297,6 +310,8 @@ def test_an_out_folder_the_system_refuses_is_one_line_with_exit_1(tmp_path: Path
     (["sweep", "--out", "{tmp}/s", "--param", "batch_size", "--values", ""], "--values needs at least one value"),
     (["sweep", "--out", "{tmp}/s", "--param", "batch_size", "--values", "0"], "batch_size must be positive"),
     (["sweep", "--out", "{tmp}/s", "--param", "seed", "--values", "1,2"], "--param seed: every value already runs"),
+    (["reproduce", "--out", "{run}", "--seeds", "1"], "holds a training run (episodes.csv), not a study"),
+    (["study", "--out", "{run}", "--tasks", "Pendulum-v1"], "holds a training run (episodes.csv), not a study"),
     (["sweep", "--out", "{tmp}/s", "--param", "buffer-size", "--values", "10"], "batch_size (64) is larger than "
                                                                                 "buffer_size (10)"),
 ])

@@ -125,8 +125,7 @@ def _reproduce(options: argparse.Namespace) -> int:
     if unknown:
         raise ConfigError(f"--algos: unknown algorithm(s) {', '.join(unknown)}; choose from ddpg, pe-ddpg")
     base = _study_config(options)
-    root = Path(options.out)
-    require_folder_path(root)
+    root = _study_folder(options.out)
     # Seed by seed, the algorithms side by side: both then run under the same
     # load, which keeps their wall times comparable.
     specs = [RunSpec(f"{algo}-seed{seed:02d}", base.replace(algo=algo, seed=seed))
@@ -160,8 +159,7 @@ def _sweep(options: argparse.Namespace) -> int:
         raise ConfigError("--param seed: every value already runs seeds 0 .. --seeds - 1; sweep another setting")
     values = [Config.parse_setting(f"{param}={text}", "--values")[1]
               for text in _list(options.values, "--values")]
-    root = Path(options.out)
-    require_folder_path(root)
+    root = _study_folder(options.out)
     configs = {value: base.replace(**{param: value}) for value in values}
     specs = [RunSpec(f"{param}={value}-seed{seed:02d}", config.replace(seed=seed))
              for value, config in configs.items() for seed in range(options.seeds)]
@@ -189,8 +187,7 @@ def _study(options: argparse.Namespace) -> int:
     base = _study_config(options, steps=options.steps)
     fixed = frozenset(Config.parse_setting(assignment)[0] for assignment in options.set or ())
     specs = comparison_specs(base, tasks, algos, prioritizations, options.seeds, fixed)
-    root = Path(options.out)
-    require_folder_path(root)
+    root = _study_folder(options.out)
     for spec in {spec.config.env_id: spec for spec in specs}.values():
         make_env(spec.config).close()  # an unknown task or a missing extra fails before any run starts
     run_study(specs, root, workers=options.workers, progress=False if options.quiet else None)
@@ -208,6 +205,16 @@ def _choices(values: list[str], option: str, allowed: tuple[str, ...]) -> list[s
     if unknown:
         raise ConfigError(f"{option}: unknown {', '.join(unknown)}; choose from {', '.join(allowed)}")
     return values
+
+
+def _study_folder(out: str) -> Path:
+    """--out of a study: a folder that exists or can be made, and not a training run's (its runs/ would mix with
+    the run's own files)."""
+    root = Path(out)
+    require_folder_path(root)
+    if (root / "episodes.csv").is_file():
+        raise ConfigError(f"--out {root} holds a training run (episodes.csv), not a study; choose another folder")
+    return root
 
 
 def _study_config(options: argparse.Namespace, **budget: int) -> Config:

@@ -124,8 +124,17 @@ def require_folder_path(path: Path) -> None:
 
 
 def _read_rows(csv_path: Path) -> list[dict[str, float]]:
+    """episodes.csv's rows; ConfigError naming the first line that is not one row of numbers under the header."""
+    rows = []
     with csv_path.open(newline="") as handle:
-        return [{key: float(value) for key, value in row.items()} for row in csv.DictReader(handle)]
+        reader = csv.DictReader(handle)
+        for row in reader:
+            try:
+                rows.append({key: float(value) for key, value in row.items()})
+            except (TypeError, ValueError):  # a cell missing (None), one too many (key None) or not a number
+                raise ConfigError(f"{csv_path}, line {reader.line_num}: not a row of {len(reader.fieldnames or ())} "
+                                  "numbers; the file was edited or damaged, so this run cannot be read") from None
+    return rows
 
 
 def _first_missing(path: Path) -> Path | None:
