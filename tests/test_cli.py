@@ -68,8 +68,10 @@ def one_line_error(code: int, err: str, expected_code: int, message: str) -> Non
     (["--set", "checkpoint_every=0"], "checkpoint_every must be positive"),
     (["--set", "random_steps=-1"], "random_steps and learning_starts must be >= 0"),
     (["--set", "seed"], "expects key=value"),
-    (["--free-actors"], "--free-actors: only with --actors"),
-    (["--ratio-tolerance", "1000", "--shards", "1"], "--shards, --ratio-tolerance: only with --actors"),
+    (["--free-actors"], "--free-actors: only for a distributed run (--actors N)"),
+    (["--ratio-tolerance", "1000", "--shards", "1"], "--shards, --ratio-tolerance: only for a distributed run"),
+    (["--shards", "0"], "--shards: only for a distributed run"),
+    (["--actors", "2", "--set", "actors=none", "--shards", "2"], "--shards: only for a distributed run"),
 ])
 def test_bad_arguments_exit_with_one_line(args: list[str], message: str, tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
@@ -216,6 +218,7 @@ def test_resume_and_evaluate_skip_a_corrupt_newest_checkpoint_with_one_line(
 
 def test_a_resume_past_a_corrupt_checkpoint_keeps_intact_ones_in_rotation(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from pe_ddpg import preset, train
     from pe_ddpg.checkpoint import read_checkpoint
 
     run = tmp_path / "run"
@@ -227,21 +230,45 @@ def test_a_resume_past_a_corrupt_checkpoint_keeps_intact_ones_in_rotation(
                             "--set", "checkpoint_every=2"], capsys)
     assert code == 0 and "using episode-000002" in err
     kept = sorted(path.name for path in (run / "checkpoints").iterdir())
-    assert kept == ["episode-000002", "episode-000004", "skipped-episode-000003"]
-    assert [read_checkpoint(run / "checkpoints" / name).episodes_done for name in kept[:2]] == [2, 4]
+    assert kept == ["episode-000002", "episode-000004"]  # the set-aside one went with the checkpoint after it
+    assert [read_checkpoint(run / "checkpoints" / name).episodes_done for name in kept] == [2, 4]
+
+    # Until a checkpoint at or after its episode exists, the corrupt one is kept aside, out of the rotation.
+    _corrupt(run / "checkpoints" / "episode-000004" / "agent.pt")
+
+    def stop_before_the_next_checkpoint(record: dict[str, float]) -> None:
+        raise KeyboardInterrupt
+
+    config = preset("thesis", episodes=6, max_episode_steps=20, hidden_sizes=(8, 8), learning_starts=5)
+    with pytest.raises(KeyboardInterrupt):
+        train(config, out=run, resume=True, progress=False, on_episode=stop_before_the_next_checkpoint)
+    assert sorted(path.name for path in (run / "checkpoints").iterdir()) == \
+        ["episode-000002", "skipped-episode-000004"]
+    assert read_checkpoint(run / "checkpoints" / "episode-000002").episodes_done == 2
 
 
-@pytest.mark.parametrize("damage", ["garbage,,,\n", "1,2\n", "1,2,3,4,5,6,7,8,9,10,11\n"])
+@pytest.mark.parametrize("damage", ["garbage,,,", "1,2", "1,2,3,4,5,6,7,8,9,10,11"])
 def test_a_damaged_episodes_csv_is_one_line_naming_the_line_and_changes_nothing(
         damage: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     run = tmp_path / "run"
     assert run_cli(["train", "--episodes", "2", "--out", str(run), *TINY], capsys)[0] == 0
-    with (run / "episodes.csv").open("a") as handle:
-        handle.write(damage)
+    lines = (run / "episodes.csv").read_text().splitlines()
+    (run / "episodes.csv").write_text("\n".join([lines[0], damage, *lines[2:]]) + "\n")
     before = snapshot(run)
     code, _, err = run_cli(["train", "--episodes", "3", "--out", str(run), "--resume", *TINY], capsys)
-    one_line_error(code, err, 2, "episodes.csv, line 4: not a row of 10 numbers")
+    one_line_error(code, err, 2, "episodes.csv, line 2: not a row of 10 numbers")
     assert snapshot(run) == before
+
+
+def test_a_torn_last_line_after_the_checkpoint_is_cut_and_the_run_resumes(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    assert run_cli(["train", "--episodes", "2", "--out", str(run), *TINY], capsys)[0] == 0
+    with (run / "episodes.csv").open("a") as handle:
+        handle.write("3,-12")  # what a crash halfway through writing episode 3's row leaves
+    code, out, _ = run_cli(["train", "--episodes", "3", "--out", str(run), "--resume", *TINY], capsys)
+    assert code == 0 and "3 episodes" in out
+    assert [row.split(",")[0] for row in (run / "episodes.csv").read_text().splitlines()[1:]] == ["1", "2", "3"]
 
 
 def test_a_refused_resume_changes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -202,7 +202,7 @@ def set_aside_after(folder: Path, episodes_done: int) -> None:
     """Rename the checkpoints in ``folder`` written after episode ``episodes_done`` to ``skipped-episode-N``: a run
     resumed from there redoes those episodes, and they were skipped as unreadable (a newer one would have been
     resumed). Left in place they would count as the newest in the rotation and push out intact ones; renamed,
-    they are out of it and still there to look at."""
+    they are out of it and still there to look at, until the run writes a checkpoint at or after them."""
     if not folder.is_dir():
         return
     for path in folder.iterdir():
@@ -263,10 +263,16 @@ def _describe(path: Path) -> dict[str, Any]:
 
 
 def _prune(folder: Path, keep: int) -> None:
-    """Delete all but the newest ``keep`` checkpoints, and leftovers of interrupted writes."""
+    """Delete all but the newest ``keep`` checkpoints, the set-aside ones of episodes that have a new checkpoint
+    at or after them (set_aside_after), and leftovers of interrupted writes."""
     checkpoints = sorted((p for p in folder.iterdir() if _NAME.match(p.name)),
                          key=lambda p: int(_NAME.match(p.name).group(1)))  # type: ignore[union-attr]
     for old in checkpoints[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
+    newest = int(_NAME.match(checkpoints[-1].name).group(1)) if checkpoints else 0  # type: ignore[union-attr]
+    for aside in folder.glob(f"{_SKIPPED_PREFIX}episode-*"):
+        match = _NAME.match(aside.name.removeprefix(_SKIPPED_PREFIX))
+        if match and int(match.group(1)) <= newest:
+            shutil.rmtree(aside, ignore_errors=True)
     for leftover in folder.glob(f"{_TEMPORARY_PREFIX}*"):
         shutil.rmtree(leftover, ignore_errors=True)

@@ -74,10 +74,11 @@ def config_from_options(options: argparse.Namespace) -> Config:
         changes[key] = value
     if changes.get("actors") is None:  # a distributed option given alone would otherwise pass as the default
         given = [flag for flag, option in (("--shards", "shards"), ("--ray-address", "ray_address"),
-                                           ("--ratio-tolerance", "ratio_tolerance"), ("--free-actors", "free_actors"))
-                 if getattr(options, option, None) not in (None, False)]
+                                           ("--ratio-tolerance", "ratio_tolerance"))
+                 if getattr(options, option, None) is not None]
+        given += ["--free-actors"] if getattr(options, "free_actors", False) is True else []
         if given:
-            raise ConfigError(f"{', '.join(given)}: only with --actors (the distributed run)")
+            raise ConfigError(f"{', '.join(given)}: only for a distributed run (--actors N)")
     return preset(options.preset, **changes)
 
 

@@ -63,7 +63,8 @@ class RunFolder:
         if not resume and (csv_path.exists() or (path / "checkpoints").exists()):
             raise ConfigError(f"{path} already holds a run: resume it, or choose another output folder")
         require_folder_path(path)
-        rows = _read_rows(csv_path) if resume and csv_path.exists() else []
+        # Only the rows up to the checkpoint are read: the rest is done again, torn last line included.
+        rows = _read_rows(csv_path, limit=episodes_done) if resume and csv_path.exists() else []
         if len(rows) < episodes_done:
             raise ConfigError(f"cannot resume {path}: its newest intact checkpoint was written after episode "
                               f"{episodes_done}, but episodes.csv records only {len(rows)} episode(s); "
@@ -123,12 +124,15 @@ def require_folder_path(path: Path) -> None:
             return
 
 
-def _read_rows(csv_path: Path) -> list[dict[str, float]]:
-    """episodes.csv's rows; ConfigError naming the first line that is not one row of numbers under the header."""
-    rows = []
+def _read_rows(csv_path: Path, limit: int | None = None) -> list[dict[str, float]]:
+    """episodes.csv's rows (the first ``limit``); ConfigError naming the first line that is not one row of numbers
+    under the header."""
+    rows: list[dict[str, float]] = []
     with csv_path.open(newline="") as handle:
         reader = csv.DictReader(handle)
         for row in reader:
+            if limit is not None and len(rows) == limit:
+                break
             try:
                 rows.append({key: float(value) for key, value in row.items()})
             except (TypeError, ValueError):  # a cell missing (None), one too many (key None) or not a number

@@ -350,6 +350,9 @@ class Learner:
         self.lock = threading.Lock()
         self._per_request = max(prefetch, 1)
         self._ready: queue.Queue[SampledBatch | BaseException] = queue.Queue()
+        # Batches drawn whose samples the limiter does not count yet (changed under the lock): counting them from
+        # the queue instead would let the thread draw one too many between a step's get and its count.
+        self._uncounted = 0
         self._taken = threading.Event()  # a step took a batch: the thread may draw again
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -363,7 +366,7 @@ class Learner:
         self.beta = beta
         if self._thread is None:
             with self.lock:
-                for batch in self._draw(pending=0):
+                for batch in self._draw():
                     self._ready.put(batch)
         try:
             found = self._ready.get(timeout=_IDLE_SECONDS if self._thread is not None else 0.0)
@@ -371,8 +374,10 @@ class Learner:
             return None
         if isinstance(found, BaseException):
             raise found
+        with self.lock:
+            self.limiter.samples += len(found)
+            self._uncounted -= 1
         self._taken.set()
-        self.limiter.samples += len(found)
         update = self.agent.update(found)
         self.replay.give_priorities(found, update.td_errors)
         self.updates += 1
@@ -384,16 +389,18 @@ class Learner:
         if self._thread is not None:
             self._thread.join(timeout=self.replay.timeout + 1.0)
 
-    def _draw(self, pending: int) -> list[SampledBatch]:
-        """Batches, if the shards can give them and the rate limiter allows them beyond ``pending`` batches drawn
-        and not yet used; none otherwise."""
+    def _draw(self) -> list[SampledBatch]:
+        """Batches (called with the lock held): as many, up to the prefetch, as the rate limiter allows beyond
+        those drawn and not yet counted, if the shards can give them; none otherwise."""
         self.replay.check()
         batch_size = self.replay.batch_size
-        count = self.limiter.batches_allowed(batch_size, pending * batch_size, most=self._per_request)
+        count = self.limiter.batches_allowed(batch_size, self._uncounted * batch_size, most=self._per_request)
         if count == 0:
             return []
         request = self.replay.request(count)
-        return (self.replay.collect(request, self.beta) or []) if request is not None else []
+        batches = (self.replay.collect(request, self.beta) or []) if request is not None else []
+        self._uncounted += len(batches)
+        return batches
 
     def _prefetch(self) -> None:
         try:
@@ -403,7 +410,7 @@ class Learner:
                     self._taken.clear()
                     continue
                 with self.lock:
-                    batches = self._draw(pending=self._ready.qsize())
+                    batches = self._draw()
                 for batch in batches:
                     self._ready.put(batch)
                 if not batches:
