@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 from pe_ddpg import preset
 from pe_ddpg.cli import main
-from pe_ddpg.comparison import interquartile_mean, score_run, stratified_interval, write_comparison_report
+from pe_ddpg.comparison import (
+    interquartile_mean,
+    probability_of_improvement,
+    score_run,
+    stratified_interval,
+    write_comparison_report,
+)
 from pe_ddpg.run_folder import EPISODE_COLUMNS
 from pe_ddpg.study import comparison_specs, variant_of
 from scipy import stats
@@ -77,6 +83,30 @@ def test_the_report_normalizes_per_task_and_ranks_the_variants(tmp_path: Path) -
     assert "| better |" in text and "IQM of normalized scores" in text
     assert json.loads((tmp_path / "comparison.json").read_text())["budget_steps"] == 100
     assert (tmp_path / "fig_easy.png").stat().st_size > 0 and (tmp_path / "fig_hard.png").stat().st_size > 0
+    # Against the first variant ("worse"): on "easy", better - worse = 1 on every seed; on "hard", 1000.
+    versus = summary["against_baseline"]["final_return"]["better"]
+    assert summary["baseline"] == "worse"
+    assert versus["easy"]["value"] == pytest.approx(1.0) and versus["easy"]["ci95"] == pytest.approx([1.0, 1.0])
+    assert versus["hard"]["value"] == pytest.approx(1000.0)
+    # Seeds 0..2 give returns level+0..2: on "easy" better (1, 2, 3) beats worse (0, 1, 2) in 6 of 9 pairs and
+    # ties in 2 (P = 7/9); on "hard" always (P = 1); averaged over the two tasks, 8/9.
+    assert versus["probability_of_improvement"]["value"] == pytest.approx((7 / 9 + 1.0) / 2)
+    low, high = versus["probability_of_improvement"]["ci95"]
+    assert 0.5 < low <= 8 / 9 <= high <= 1.0
+    assert "## Against worse: final return" in text and "| better | +1.0 [+1.0, +1.0] | +1000.0" in text
+
+
+def test_the_probability_of_improvement_counts_wins_and_half_ties_per_task() -> None:
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(size=(5, 3)), rng.normal(size=(4, 3))
+    by_hand = np.mean([np.mean([(a > b) + 0.5 * (a == b) for a in x[:, t] for b in y[:, t]]) for t in range(3)])
+    assert float(probability_of_improvement(x, y)) == pytest.approx(by_hand)
+    assert float(probability_of_improvement(x, y)) == pytest.approx(1.0 - float(probability_of_improvement(y, x)))
+    assert float(probability_of_improvement(x, x)) == pytest.approx(0.5)
+    assert float(probability_of_improvement(x + 100.0, x)) == 1.0
+    # Mann-Whitney's U over all pairs, per task: the same number.
+    u = stats.mannwhitneyu(x[:, 0], y[:, 0]).statistic
+    assert float(probability_of_improvement(x[:, :1], y[:, :1])) == pytest.approx(u / (5 * 4))
 
 
 def test_variants_get_their_published_settings_unless_fixed() -> None:

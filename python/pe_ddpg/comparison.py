@@ -14,7 +14,16 @@ What ``pe-ddpg study`` reports, following the protocol of Agarwal et al. (2021,
   task (0 the worst run's score, 1 the best's), and the **interquartile mean**
   (the mean of the middle 50% of all normalized run scores of a variant) is
   given with a 95% **stratified** bootstrap interval: seeds are resampled with
-  replacement within each task, independently across tasks.
+  replacement within each task, independently across tasks;
+- against the first variant (the baseline: ``td3`` in tools/beyond.sh): per task,
+  the mean over seeds of each variant's score minus the baseline's on the same
+  seed (runs of one seed share the environment's seed, the networks'
+  initialization and the warm-up actions), with a 95% bootstrap interval over
+  seeds; across tasks, the **probability of improvement** of Agarwal et al.:
+  the chance that a run of the variant scores above a run of the baseline on
+  the same task (ties count one half), averaged over tasks, with a 95%
+  stratified bootstrap interval (each variant's seeds resampled within each
+  task).
 
 Agarwal et al.'s own package, rliable, is not used: its bootstrap comes from
 ``arch``, whose 7.2 release fails to import beside pandas 3.1 (a TypeError in
@@ -36,7 +45,8 @@ import numpy as np
 
 from .report import bootstrap_interval
 
-__all__ = ["RunScores", "interquartile_mean", "score_run", "stratified_interval", "write_comparison_report"]
+__all__ = ["RunScores", "interquartile_mean", "probability_of_improvement", "score_run", "stratified_interval",
+           "write_comparison_report"]
 
 FINAL_FRACTION = 0.1
 BOOTSTRAP_SAMPLES = 10_000
@@ -95,6 +105,28 @@ def stratified_interval(scores: np.ndarray, statistic: Callable[[np.ndarray], np
     return float(low), float(high)
 
 
+def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) + P(X = Y) / 2 for a run X of one variant and a run Y of another on the same task, averaged over
+    tasks: ``x`` and ``y`` are (..., seeds, tasks) scores (their seed counts may differ)."""
+    greater = (x[..., :, None, :] > y[..., None, :, :]).mean(axis=(-3, -2))
+    ties = (x[..., :, None, :] == y[..., None, :, :]).mean(axis=(-3, -2))
+    return np.asarray((greater + 0.5 * ties).mean(axis=-1))
+
+
+def _improvement_interval(x: np.ndarray, y: np.ndarray, rng: np.random.Generator,
+                          level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap of probability_of_improvement, each variant's seeds resampled within each task."""
+    draws = []
+    for start in range(0, BOOTSTRAP_SAMPLES, 500):
+        count = min(500, BOOTSTRAP_SAMPLES - start)
+        resampled = [np.take_along_axis(np.broadcast_to(a, (count, *a.shape)),
+                                        rng.integers(0, a.shape[0], (count, *a.shape)), axis=1) for a in (x, y)]
+        draws.append(probability_of_improvement(*resampled))
+    tail = (1.0 - level) / 2.0 * 100.0
+    low, high = np.percentile(np.concatenate(draws), [tail, 100.0 - tail])
+    return float(low), float(high)
+
+
 def write_comparison_report(root: Path, runs: Mapping[str, Mapping[str, Mapping[int, Path]]], budget_steps: int,
                             *, command: str = "", seed: int = 0) -> dict[str, Any]:
     """comparison.md, comparison.json and one figure per task, from ``runs[task][variant][seed]`` run folders."""
@@ -128,15 +160,46 @@ def write_comparison_report(root: Path, runs: Mapping[str, Mapping[str, Mapping[
                 "ci95": stratified_interval(matrix, interquartile_mean, rng),
                 "seeds_per_task": seeds}
 
+    baseline = variants[0]
+    against: dict[str, Any] = {metric: {} for metric in ("final_return", "auc")}
+    for metric in against:
+        for variant in variants[1:]:
+            versus: dict[str, Any] = {}
+            for task in tasks:
+                by_seed, base = scores[task].get(variant, {}), scores[task].get(baseline, {})
+                paired = sorted(set(by_seed) & set(base))
+                if paired:
+                    differences = np.array([getattr(by_seed[s], metric) - getattr(base[s], metric)
+                                            for s in paired])[:, None]
+                    versus[task] = {"value": float(differences.mean()), "seeds": paired,
+                                    "ci95": bootstrap_interval(differences, _mean_over_seeds, rng)}
+            if all(variant in scores[task] and baseline in scores[task] for task in tasks):
+                x, y = (_score_matrix(scores, name, metric, tasks) for name in (variant, baseline))
+                versus["probability_of_improvement"] = {"value": float(probability_of_improvement(x, y)),
+                                                        "ci95": _improvement_interval(x, y, rng)}
+            against[metric][variant] = versus
+
     summary = {"command": command, "budget_steps": budget_steps, "per_task": per_task, "across_tasks": across,
+               "baseline": baseline, "against_baseline": against,
                "protocol": "final return: mean of episodes ending in the last 10% of steps; auc: step-weighted mean "
                            "return; 95% bootstrap over seeds; across tasks: IQM of per-task min-max normalized "
-                           "scores, 95% stratified bootstrap"}
+                           "scores, 95% stratified bootstrap; against the baseline: per-task mean of seed-paired "
+                           "differences, 95% bootstrap over seeds, and the probability of improvement averaged over "
+                           "tasks, 95% stratified bootstrap"}
     (root / "comparison.json").write_text(json.dumps(summary, indent=1))
     (root / "comparison.md").write_text(_markdown(summary, tasks, variants))
     for task in tasks:
         _plot_task(root / f"fig_{_file_name(task)}.png", task, scores[task], budget_steps)
     return summary
+
+
+def _score_matrix(scores: Mapping[str, Mapping[str, Mapping[int, RunScores]]], variant: str, metric: str,
+                  tasks: list[str]) -> np.ndarray:
+    """(seeds, tasks) raw scores of a variant, its first common number of seeds on every task."""
+    seeds = min(len(scores[task][variant]) for task in tasks)
+    matrix = np.array([[getattr(run, metric) for run in list(scores[task][variant].values())[:seeds]]
+                       for task in tasks])
+    return np.asarray(matrix.T)
 
 
 def _mean_over_seeds(values: np.ndarray) -> np.ndarray:
@@ -178,7 +241,26 @@ def _markdown(summary: Mapping[str, Any], tasks: list[str], variants: list[str])
             cells.append(_cell(across, "iqm") if across else "n/a")
             lines.append(f"| {variant} | " + " | ".join(cells) + " |")
         lines.append("")
+    baseline = summary["baseline"]
+    for metric, heading in (("final_return", "final return"), ("auc", "area under the curve")):
+        lines += [f"## Against {baseline}: {heading}", "",
+                  f"Per task: the variant's score minus {baseline}'s on the same seed, mean over seeds. Last "
+                  f"column: the probability that a run of the variant beats a run of {baseline} on the same task, "
+                  "averaged over tasks (0.5: no difference).", "",
+                  "| variant | " + " | ".join(tasks) + f" | P(better than {baseline}) |",
+                  "| --- |" + " --- |" * (len(tasks) + 1)]
+        for variant, entry in summary["against_baseline"][metric].items():
+            cells = [_signed_cell(entry[task]) if task in entry else "n/a" for task in tasks]
+            chance = entry.get("probability_of_improvement")
+            cells.append(_cell(chance) if chance else "n/a")
+            lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+        lines.append("")
     return "\n".join(lines)
+
+
+def _signed_cell(entry: Mapping[str, Any]) -> str:
+    low, high = entry["ci95"]
+    return f"{entry['value']:+.1f} [{low:+.1f}, {high:+.1f}]"
 
 
 def _plot_task(path: Path, task: str, by_variant: Mapping[str, Mapping[int, RunScores]], budget_steps: int) -> None:
