@@ -350,9 +350,12 @@ class Learner:
         self.lock = threading.Lock()
         self._per_request = max(prefetch, 1)
         self._ready: queue.Queue[SampledBatch | BaseException] = queue.Queue()
-        # Batches drawn whose samples the limiter does not count yet (changed under the lock): counting them from
-        # the queue instead would let the thread draw one too many between a step's get and its count.
+        # Batches drawn or being drawn whose samples the limiter does not count yet, and its own lock, held only
+        # to change the counts (the lock above is held across a draw's remote calls, which a step must not wait
+        # for): counting them from the queue instead let the thread draw one too many between a step's get and
+        # its count.
         self._uncounted = 0
+        self._counting = threading.Lock()
         self._taken = threading.Event()  # a step took a batch: the thread may draw again
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -374,7 +377,7 @@ class Learner:
             return None
         if isinstance(found, BaseException):
             raise found
-        with self.lock:
+        with self._counting:
             self.limiter.samples += len(found)
             self._uncounted -= 1
         self._taken.set()
@@ -394,12 +397,16 @@ class Learner:
         those drawn and not yet counted, if the shards can give them; none otherwise."""
         self.replay.check()
         batch_size = self.replay.batch_size
-        count = self.limiter.batches_allowed(batch_size, self._uncounted * batch_size, most=self._per_request)
-        if count == 0:
-            return []
-        request = self.replay.request(count)
-        batches = (self.replay.collect(request, self.beta) or []) if request is not None else []
-        self._uncounted += len(batches)
+        with self._counting:  # reserved before the remote calls, so that a step's count never meets a stale one
+            count = self.limiter.batches_allowed(batch_size, self._uncounted * batch_size, most=self._per_request)
+            self._uncounted += count
+        batches: list[SampledBatch] = []
+        try:
+            request = self.replay.request(count) if count else None
+            batches = (self.replay.collect(request, self.beta) or []) if request is not None else []
+        finally:
+            with self._counting:
+                self._uncounted -= count - len(batches)
         return batches
 
     def _prefetch(self) -> None:
