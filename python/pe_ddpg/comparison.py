@@ -94,15 +94,7 @@ def stratified_interval(scores: np.ndarray, statistic: Callable[[np.ndarray], np
 
     ``statistic`` maps (..., seeds, tasks) to (...).
     """
-    seeds, tasks = scores.shape
-    draws = []
-    for start in range(0, BOOTSTRAP_SAMPLES, 500):
-        count = min(500, BOOTSTRAP_SAMPLES - start)
-        rows = rng.integers(0, seeds, (count, seeds, tasks))
-        draws.append(statistic(np.take_along_axis(np.broadcast_to(scores, (count, seeds, tasks)), rows, axis=1)))
-    tail = (1.0 - level) / 2.0 * 100.0
-    low, high = np.percentile(np.concatenate(draws), [tail, 100.0 - tail])
-    return float(low), float(high)
+    return _percentile_interval(lambda count: statistic(_resampled(scores, count, rng)), level)
 
 
 def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -116,12 +108,20 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 def _improvement_interval(x: np.ndarray, y: np.ndarray, rng: np.random.Generator,
                           level: float = 0.95) -> tuple[float, float]:
     """Percentile bootstrap of probability_of_improvement, each variant's seeds resampled within each task."""
-    draws = []
-    for start in range(0, BOOTSTRAP_SAMPLES, 500):
-        count = min(500, BOOTSTRAP_SAMPLES - start)
-        resampled = [np.take_along_axis(np.broadcast_to(a, (count, *a.shape)),
-                                        rng.integers(0, a.shape[0], (count, *a.shape)), axis=1) for a in (x, y)]
-        draws.append(probability_of_improvement(*resampled))
+    return _percentile_interval(
+        lambda count: probability_of_improvement(_resampled(x, count, rng), _resampled(y, count, rng)), level)
+
+
+def _resampled(scores: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` bootstrap copies of a (seeds, tasks) array, seeds drawn with replacement within each task."""
+    rows = rng.integers(0, scores.shape[0], (count, *scores.shape))
+    return np.take_along_axis(np.broadcast_to(scores, (count, *scores.shape)), rows, axis=1)
+
+
+def _percentile_interval(draw: Callable[[int], np.ndarray], level: float) -> tuple[float, float]:
+    """The central ``level`` interval of BOOTSTRAP_SAMPLES statistics, which ``draw(count)`` makes 500 at a time
+    (memory stays bounded)."""
+    draws = [draw(min(500, BOOTSTRAP_SAMPLES - start)) for start in range(0, BOOTSTRAP_SAMPLES, 500)]
     tail = (1.0 - level) / 2.0 * 100.0
     low, high = np.percentile(np.concatenate(draws), [tail, 100.0 - tail])
     return float(low), float(high)
