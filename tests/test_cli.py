@@ -17,6 +17,8 @@ from pe_ddpg import Config, ConfigError, preset, train
 from pe_ddpg.checkpoint import latest_checkpoint
 from pe_ddpg.cli import main
 from pe_ddpg.progress import RunProgress
+from pe_ddpg.study import steps_recorded
+from processes import alive, descendants
 
 
 def run_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
@@ -429,6 +431,45 @@ def test_ctrl_c_exits_130_in_one_line_and_the_run_resumes(tmp_path: Path) -> Non
     done = subprocess.run([sys.executable, "-m", "pe_ddpg", "train", "--episodes", "3", "--out", str(run),
                            "--resume", *TINY], capture_output=True, text=True, check=False)
     assert done.returncode == 0 and "3 episodes" in done.stdout, done.stderr
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the study's processes from /proc")
+def test_sigterm_ends_a_studys_workers_too_and_its_runs_resume(tmp_path: Path) -> None:
+    study = tmp_path / "study"
+    # Pendulum's 200-step episodes, two seeds on two workers: both runs are under way when the signal comes.
+    command = [sys.executable, "-m", "pe_ddpg", "study", "--out", str(study), "--tasks", "Pendulum-v1",
+               "--algos", "ddpg", "--seeds", "2", "--workers", "2", "--steps", "2000", "--preset", "thesis",
+               "--set", "hidden_sizes=8,8", "--set", "learning_starts=5", "--set", "checkpoint_every=1", "--quiet"]
+    runs = [study / "runs" / f"Pendulum-v1__ddpg__seed{seed:02d}" for seed in range(2)]
+    child = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    started: dict[int, str] = {}
+    deadline = time.monotonic() + 180
+    try:
+        while not all(latest_checkpoint(run / "checkpoints") for run in runs):
+            assert child.poll() is None and time.monotonic() < deadline, "the runs never wrote a checkpoint"
+            started.update(descendants(child.pid))
+            time.sleep(0.1)
+        started.update(descendants(child.pid))
+        child.send_signal(signal.SIGTERM)  # the study's process alone, as kill or a process manager sends it
+        # (Workers left running would keep the stderr pipe open: this would time out.)
+        _, err = child.communicate(timeout=120)
+    finally:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGKILL)
+    assert child.returncode == 143, err
+    assert err == "pe-ddpg: terminated (a run continues from its last checkpoint with --resume)\n"
+    workers = [pid for pid, line in started.items() if "multiprocessing" in line]
+    assert len(workers) >= 3, started  # two workers and the manager serving their progress queue
+    # multiprocessing's resource tracker ends on its own once the study's process has gone: a moment later.
+    left = {pid: line for pid, line in started.items() if alive(pid)}
+    while left and time.monotonic() < deadline:
+        time.sleep(0.1)
+        left = {pid: line for pid, line in left.items() if alive(pid)}
+    assert left == {}
+    assert all(0 < steps_recorded(run) < 2000 for run in runs)
+    done = subprocess.run(command, capture_output=True, text=True, check=False, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert [steps_recorded(run) for run in runs] == [2000, 2000]
 
 
 def test_config_error_is_a_value_error_for_library_users() -> None:

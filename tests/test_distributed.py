@@ -32,7 +32,7 @@ except ValueError:
 
 from pe_ddpg.distributed.learner import ShardedReplay, split_positions
 from pe_ddpg.distributed.shard import Chunk, ReplayShard
-from ray_processes import descendants
+from processes import descendants
 from test_buffer_distribution import grouped_chisquare
 
 # Small networks, short episodes, the replay ratio held (ratio_tolerance): seconds per run.

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -18,7 +19,7 @@ from pe_ddpg.checkpoint import latest_checkpoint, read_checkpoint
 from pe_ddpg.distributed.actor import actor_sigma
 from pe_ddpg.distributed.rate_limiter import SampleToInsertRatio
 from pe_ddpg.distributed.shard import shard_capacity
-from ray_processes import alive, descendants
+from processes import alive, descendants
 from test_cli import TINY, one_line_error, run_cli
 
 DISTRIBUTED = ["--actors", "2", "--shards", "2", "--set", "chunk_size=10", "--set", "remote_timeout=45",
@@ -146,7 +147,15 @@ def test_without_ray_actors_exit_with_one_line_naming_the_extra(tmp_path: Path, 
     assert list(tmp_path.iterdir()) == []
 
 
-def test_ctrl_c_writes_a_checkpoint_and_leaves_no_ray_process_running(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("stop", "code", "said"), [
+    # Ctrl-C on a terminal signals the whole foreground process group, Ray's processes included.
+    (lambda pid: os.killpg(pid, signal.SIGINT), 130, "interrupted"),
+    # A process manager (kill, systemd, a batch scheduler) signals the driver alone; Ray's own SIGTERM handler
+    # would exit it without the run's checkpoint.
+    (lambda pid: os.kill(pid, signal.SIGTERM), 143, "terminated"),
+], ids=["ctrl-c", "sigterm"])
+def test_a_stop_writes_a_checkpoint_and_leaves_no_ray_process_running(
+        tmp_path: Path, stop: Callable[[int], None], code: int, said: str) -> None:
     pytest.importorskip("ray")
     run = tmp_path / "run"
     # No periodic checkpoint: the one found afterwards is Ctrl-C's.
@@ -161,14 +170,13 @@ def test_ctrl_c_writes_a_checkpoint_and_leaves_no_ray_process_running(tmp_path: 
             started.update(descendants(child.pid))
             time.sleep(0.2)
         started.update(descendants(child.pid))
-        # Ctrl-C on a terminal signals the whole foreground process group, Ray's processes included.
-        os.killpg(child.pid, signal.SIGINT)
+        stop(child.pid)
         _, err = child.communicate(timeout=120)
     finally:
         if child.poll() is None:
             child.kill()
-    assert child.returncode == 130, err
-    assert err.endswith("pe-ddpg: interrupted (a run continues from its last checkpoint with --resume)\n"), err
+    assert child.returncode == code, err
+    assert err.endswith(f"pe-ddpg: {said} (a run continues from its last checkpoint with --resume)\n"), err
     ray_processes = {pid: command for pid, command in started.items()
                      if "raylet" in command or "gcs_server" in command or command.startswith("ray::")}
     commands = " ".join(ray_processes.values())

@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
+import signal
 import sys
-from collections.abc import Mapping, Sequence
+import threading
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
+from types import FrameType
 from typing import Any, get_args
 
 from .buffers import BufferFileError
@@ -29,15 +33,50 @@ def main(argv: Sequence[str] | None = None) -> int:
         arguments.insert(0, "train")  # `pe-ddpg` alone trains with the defaults
     options = parser.parse_args(arguments)
     _report_library_warnings()
+    sigterm = _SigtermAsInterrupt()
     try:
-        return int(options.command(options) or 0)
+        with sigterm.installed():
+            return int(options.command(options) or 0)
     except USER_ERRORS as error:
         parser.exit(2, f"pe-ddpg: error: {error}\n")
     except OSError as error:  # a folder that cannot be made or written, a file that cannot be read
         where = f"{error.filename}: " if error.filename else ""
         parser.exit(1, f"pe-ddpg: error: {where}{error.strerror or error}\n")
     except KeyboardInterrupt:
-        parser.exit(130, "pe-ddpg: interrupted (a run continues from its last checkpoint with --resume)\n")
+        if sigterm.received:
+            parser.exit(128 + signal.SIGTERM, f"pe-ddpg: terminated {_RESUMABLE}\n")
+        parser.exit(130, f"pe-ddpg: interrupted {_RESUMABLE}\n")
+
+
+_RESUMABLE = "(a run continues from its last checkpoint with --resume)"
+
+
+class _SigtermAsInterrupt:
+    """SIGTERM, as kill, a process manager or a batch scheduler sends it, raises KeyboardInterrupt where Ctrl-C
+    would: a study's workers, a distributed run's actors and Ray's processes then end as an interrupt ends them,
+    where the default action would end this process alone. Whether it came is kept here, not in the exception's
+    type: Ray turns an exception raised by a signal handler during its calls into a plain KeyboardInterrupt."""
+
+    def __init__(self) -> None:
+        self.received = False
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[None]:
+        """The handler, while the command runs (in the main thread only: elsewhere none can be set)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = signal.signal(signal.SIGTERM, self._interrupt)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+    def _interrupt(self, signum: int, frame: FrameType | None) -> None:
+        self.received = True
+        # Once: a second SIGTERM must not cut short the cleanup the first one started (that has timeouts).
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        raise KeyboardInterrupt
 
 
 class _OneLinePerWarning(logging.Handler):

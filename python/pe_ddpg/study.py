@@ -270,13 +270,14 @@ def _run_one(spec: RunSpec, path: str, events: Any) -> None:
 def _run_on_ray(pending: list[RunSpec], root: Path, address: str, done: dict[str, int],
                 display: StudyProgress) -> list[str]:
     """Each pending run as a Ray task; progress from the episodes.csv files as they grow. The failures."""
-    from .distributed import import_ray
+    from .distributed import import_ray, init_ray
 
     ray = import_ray("--ray-address")
     connected = not ray.is_initialized()
     if connected:
         try:
-            ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING, configure_logging=False)
+            init_ray(ray, address=address, log_to_driver=False, logging_level=logging.WARNING,
+                     configure_logging=False)
         except (ConnectionError, ValueError, RuntimeError) as error:
             raise ConfigError(f"cannot connect to the Ray cluster at {address!r}: {error}") from None
     # One CPU each, as a local worker; retried (resuming) if its worker or node dies.

@@ -13,11 +13,14 @@ package does not need it, :func:`import_ray` says what is missing.
 from __future__ import annotations
 
 import os
+import signal
+import threading
 from types import ModuleType
+from typing import Any
 
 from ..config import ConfigError
 
-__all__ = ["import_ray"]
+__all__ = ["import_ray", "init_ray"]
 
 # Read by Ray when it is imported, or by the processes of a cluster it starts (a
 # cluster the run joins keeps its own settings); set here, on importing this
@@ -42,3 +45,16 @@ def import_ray(needed_by: str = "actors") -> ModuleType:
     except ImportError:
         raise ConfigError(f"{needed_by} needs Ray, an optional dependency: pip install 'pe-ddpg[ray]'") from None
     return ray
+
+
+def init_ray(ray: ModuleType, **options: Any) -> None:
+    """``ray.init(**options)``, keeping the SIGTERM handler the caller set.
+
+    Ray replaces it with its own, which exits at once; the ``pe-ddpg`` command's makes SIGTERM end a run as Ctrl-C
+    does (a distributed run saves its checkpoint, a study terminates its workers). Without a handler of the
+    caller's, Ray's stays.
+    """
+    callers_handler = signal.getsignal(signal.SIGTERM)
+    ray.init(**options)
+    if callable(callers_handler) and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, callers_handler)

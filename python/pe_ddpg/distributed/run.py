@@ -34,6 +34,7 @@ from ..progress import RunProgress, progress_style
 from ..run_folder import RunFolder, default_run_path
 from ..stats import BetaSchedule, UpdateStats, episode_record
 from ..train import TrainResult, make_buffer, require_resumable
+from . import init_ray
 from .actor import RolloutActor, RolloutReport, Weights
 from .learner import Learner, ShardedReplay
 from .rate_limiter import SampleToInsertRatio
@@ -101,7 +102,7 @@ def _cluster(address: str | None) -> Iterator[None]:
         return
     try:
         # "local" starts a new cluster even where RAY_ADDRESS or a running one would be found.
-        ray.init(address=address or "local", include_dashboard=False, log_to_driver=False,
+        init_ray(ray, address=address or "local", include_dashboard=False, log_to_driver=False,
                  logging_level=logging.WARNING, configure_logging=False)
     except (ConnectionError, ValueError, RuntimeError) as error:
         where = "start a local Ray cluster" if address is None else f"connect to the Ray cluster at {address!r}"

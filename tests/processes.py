@@ -1,4 +1,4 @@
-"""The processes a test started, read from /proc: what "no Ray process left running" counts."""
+"""The processes a test started, read from /proc: what "no process left running" counts (Ray's, a study's workers)."""
 
 from __future__ import annotations
 
