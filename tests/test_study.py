@@ -9,9 +9,9 @@ import re
 from pathlib import Path
 
 import pytest
-from pe_ddpg import ConfigError, preset, train
+from pe_ddpg import Config, ConfigError, preset, train
 from pe_ddpg.cli import main
-from pe_ddpg.study import RunSpec, is_finished, run_path, run_study
+from pe_ddpg.study import RunSpec, StudyError, is_finished, run_path, run_study
 
 TINY = {"episodes": 3, "max_episode_steps": 30, "hidden_sizes": (8, 8), "learning_starts": 10,
         "checkpoint_every": 1}
@@ -170,6 +170,23 @@ def test_a_study_refuses_runs_of_other_settings_in_its_folder_and_changes_nothin
     assert is_finished(run_path(tmp_path, "run"), longer.config) and rows(run_path(tmp_path, "run"))[:2] == before
     with pytest.raises(ConfigError, match="the run is 4 episodes in, past this run's budget of 2 episodes"):
         run_study([RunSpec("run", spec.config.replace(episodes=2))], tmp_path, workers=1, progress=False)
+
+
+def test_a_killed_worker_is_reported_as_that_and_the_other_runs_go_on(tmp_path: Path) -> None:
+    def on(env_id: str, seed: int) -> Config:
+        return preset("default", **{**TINY, "env_id": f"toy_envs:PeDdpgTest/{env_id}", "seed": seed})
+
+    # One worker takes the runs in order; the second's environment kills its process (as the out-of-memory killer
+    # would) during its first episode, and the pool ends the third with the same exception.
+    specs = [RunSpec("first", on("Target-v0", 0)), RunSpec("killed", on("Killed-v0", 0)),
+             RunSpec("queued", on("Target-v0", 1))]
+    with pytest.raises(StudyError) as failure:
+        run_study(specs, tmp_path, workers=1, progress=False)
+    abruptly = "not finished: a worker process of the study ended abruptly (killed, out of memory?)"
+    assert str(failure.value).splitlines() == [
+        "2 run(s) did not finish:", f"killed: {abruptly}; run the study again to resume it",
+        f"queued: {abruptly}; run the study again to resume it"]
+    assert is_finished(run_path(tmp_path, "first"), specs[0].config)
 
 
 def test_a_study_refuses_two_runs_of_one_name(tmp_path: Path) -> None:

@@ -3,6 +3,8 @@ module (the tests put their folder on the workers' PYTHONPATH), which registers 
 
 from __future__ import annotations
 
+import os
+import signal
 from typing import Any
 
 import gymnasium as gym
@@ -56,7 +58,12 @@ gym.register("PeDdpgTest/CountTo7-v0", entry_point=Count, max_episode_steps=10, 
 
 
 class Broken(Target):
-    """Target that raises at its 30th step: an environment with a bug."""
+    """Target that raises at its 30th step: an environment with a bug; with ``killed``, its process is killed
+    there instead, as the out-of-memory killer would kill it."""
+
+    def __init__(self, killed: bool = False) -> None:
+        super().__init__()
+        self._killed = killed
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         self._steps = 0
@@ -65,8 +72,12 @@ class Broken(Target):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         self._steps += 1
         if self._steps == 30:
+            if self._killed:
+                os.kill(os.getpid(), signal.SIGKILL)
             raise RuntimeError("the plant's sensor failed")
         return super().step(action)
 
 
 gym.register("PeDdpgTest/Broken-v0", entry_point=Broken, max_episode_steps=50)
+gym.register("PeDdpgTest/Killed-v0", entry_point=Broken, max_episode_steps=50, kwargs={"killed": True})
+

@@ -18,6 +18,7 @@ import queue as queue_module
 import signal
 import threading
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -193,7 +194,7 @@ def run_study(specs: list[RunSpec], root: Path, *, workers: int, progress: bool 
         failures = _run_locally(pending, root, workers, done, display)
     display.close()
     if failures:
-        raise StudyError(f"{len(failures)} run(s) failed:\n" + "\n".join(failures))
+        raise StudyError(f"{len(failures)} run(s) did not finish:\n" + "\n".join(failures))
 
 
 def _budget(spec: RunSpec) -> int:
@@ -230,6 +231,11 @@ def _run_locally(pending: list[RunSpec], root: Path, workers: int, done: dict[st
                 try:
                     future.result()
                     display.finished_run(spec.name)
+                except BrokenProcessPool:
+                    # A worker was killed (the out-of-memory killer, a signal): the pool ends every run it had,
+                    # the ones not yet started included, with this one exception. Rerunning resumes them.
+                    failures.append(f"{spec.name}: not finished: a worker process of the study ended abruptly "
+                                    "(killed, out of memory?); run the study again to resume it")
                 except Exception as error:  # a failed run must not stop the others
                     failures.append(f"{spec.name}: {type(error).__name__}: {error}")
         except BaseException:
