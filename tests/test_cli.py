@@ -458,11 +458,12 @@ def test_sigterm_ends_a_studys_workers_too_and_its_runs_resume(tmp_path: Path) -
             os.killpg(child.pid, signal.SIGKILL)
     assert child.returncode == 143, err
     assert err == "pe-ddpg: terminated (a run continues from its last checkpoint with --resume)\n"
-    workers = [pid for pid, line in started.items() if "multiprocessing" in line]
-    assert len(workers) >= 3, started  # two workers and the manager serving their progress queue
+    spawned = [pid for pid, line in started.items() if "multiprocessing.spawn" in line]
+    assert len(spawned) >= 3, started  # two workers and the manager serving their progress queue
     # multiprocessing's resource tracker ends on its own once the study's process has gone: a moment later.
     left = {pid: line for pid, line in started.items() if alive(pid)}
-    while left and time.monotonic() < deadline:
+    gone_by = time.monotonic() + 30
+    while left and time.monotonic() < gone_by:
         time.sleep(0.1)
         left = {pid: line for pid, line in left.items() if alive(pid)}
     assert left == {}

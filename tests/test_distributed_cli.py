@@ -10,12 +10,14 @@ import signal
 import subprocess
 import sys
 import time
+import types
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 from pe_ddpg import Config, ConfigError, preset
 from pe_ddpg.checkpoint import latest_checkpoint, read_checkpoint
+from pe_ddpg.distributed import init_ray
 from pe_ddpg.distributed.actor import actor_sigma
 from pe_ddpg.distributed.rate_limiter import SampleToInsertRatio
 from pe_ddpg.distributed.shard import shard_capacity
@@ -147,6 +149,56 @@ def test_without_ray_actors_exit_with_one_line_naming_the_extra(tmp_path: Path, 
     assert list(tmp_path.iterdir()) == []
 
 
+class _StoppedError(Exception):
+    pass
+
+
+class _RayStartingUp(types.ModuleType):
+    """What init_ray needs of Ray: init installs Ray's SIGTERM handler (sys.exit), as ray.init does, and takes
+    a SIGTERM while it starts if asked to."""
+
+    def __init__(self, sigterm_while_starting: bool, calls: list[str]) -> None:
+        super().__init__("ray")
+        self.sigterm_while_starting, self.calls = sigterm_while_starting, calls
+
+    def init(self, **options: object) -> None:
+        self.calls.append("init")
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(signum))
+        if self.sigterm_while_starting:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler runs at once, in this thread, and ends the sleep
+
+    def shutdown(self) -> None:
+        self.calls.append("shutdown")
+
+
+@pytest.mark.parametrize("sigterm_while_starting", [False, True])
+def test_ray_init_keeps_the_callers_sigterm_handler(sigterm_while_starting: bool) -> None:
+    calls: list[str] = []
+
+    def callers_handler(signum: int, frame: object) -> None:
+        calls.append("caller's handler")
+        raise _StoppedError
+
+    previous = signal.signal(signal.SIGTERM, callers_handler)
+    try:
+        ray = _RayStartingUp(sigterm_while_starting, calls)
+        if sigterm_while_starting:
+            with pytest.raises(_StoppedError):
+                init_ray(ray)
+            assert calls == ["init", "shutdown", "caller's handler"]
+        else:
+            init_ray(ray)
+            assert calls == ["init"]
+        assert signal.getsignal(signal.SIGTERM) is callers_handler
+        # Without a handler of the caller's, Ray's stays.
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        init_ray(_RayStartingUp(False, calls))
+        assert callable(signal.getsignal(signal.SIGTERM))
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 @pytest.mark.parametrize(("stop", "code", "said"), [
     # Ctrl-C on a terminal signals the whole foreground process group, Ray's processes included.
     (lambda pid: os.killpg(pid, signal.SIGINT), 130, "interrupted"),
@@ -183,7 +235,12 @@ def test_a_stop_writes_a_checkpoint_and_leaves_no_ray_process_running(
     assert "raylet" in commands and "gcs_server" in commands and "RolloutActor" in commands, started
     # The local cluster is on the loopback address only.
     assert "--node_ip_address=127.0.0.1 " in commands and "--node-ip-address=127.0.0.1 " in commands, commands
+    # Ray's workers end on their own once the raylet has gone (SIGTERM signals the driver alone): soon after.
     left = {pid: command for pid, command in ray_processes.items() if alive(pid)}
+    gone_by = time.monotonic() + 30
+    while left and time.monotonic() < gone_by:
+        time.sleep(0.2)
+        left = {pid: command for pid, command in left.items() if alive(pid)}
     assert left == {}, left
     checkpoint = latest_checkpoint(run / "checkpoints")
     assert checkpoint is not None

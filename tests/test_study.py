@@ -172,6 +172,23 @@ def test_a_study_refuses_runs_of_other_settings_in_its_folder_and_changes_nothin
         run_study([RunSpec("run", spec.config.replace(episodes=2))], tmp_path, workers=1, progress=False)
 
 
+def test_a_study_interrupted_while_its_manager_starts_leaves_no_process(tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    import multiprocessing
+    from multiprocessing.connection import Connection
+
+    def interrupted(self: Connection) -> object:
+        # The first read is the manager's address, sent by its process once started: Ctrl-C or SIGTERM comes
+        # while the study waits for it, before the manager is set to be stopped at exit.
+        monkeypatch.undo()
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Connection, "recv", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_study([RunSpec("run", preset("thesis", **TINY))], tmp_path, workers=1, progress=False)
+    assert multiprocessing.active_children() == []
+
+
 def test_a_killed_worker_is_reported_as_that_and_the_other_runs_go_on(tmp_path: Path) -> None:
     def on(env_id: str, seed: int) -> Config:
         return preset("default", **{**TINY, "env_id": f"toy_envs:PeDdpgTest/{env_id}", "seed": seed})

@@ -216,6 +216,22 @@ def _run_locally(pending: list[RunSpec], root: Path, workers: int, done: dict[st
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     context = multiprocessing.get_context("spawn")
+    try:
+        return _run_in_pool(context, pending, root, workers, done, display)
+    except BaseException:
+        # What the pool's own cleanup cannot reach: a manager interrupted while it started, before the with
+        # statement that stops it; a worker interrupted as it was being started, before the pool recorded it.
+        left = multiprocessing.active_children()
+        for process in left:
+            process.terminate()
+        for process in left:
+            process.join(timeout=30)
+        raise
+
+
+def _run_in_pool(context: multiprocessing.context.SpawnContext, pending: list[RunSpec], root: Path, workers: int,
+                 done: dict[str, int], display: StudyProgress) -> list[str]:
+    """_run_locally's pool, with the manager whose queue carries the workers' progress. The failures."""
     failures: list[str] = []
     with context.Manager() as manager:
         events = manager.Queue()

@@ -50,11 +50,23 @@ def import_ray(needed_by: str = "actors") -> ModuleType:
 def init_ray(ray: ModuleType, **options: Any) -> None:
     """``ray.init(**options)``, keeping the SIGTERM handler the caller set.
 
-    Ray replaces it with its own, which exits at once; the ``pe-ddpg`` command's makes SIGTERM end a run as Ctrl-C
-    does (a distributed run saves its checkpoint, a study terminates its workers). Without a handler of the
+    Ray replaces it with its own, which raises SystemExit: the run's ``finally`` clauses stop Ray's processes,
+    but no checkpoint is written. The ``pe-ddpg`` command's handler makes SIGTERM end a run as Ctrl-C does (a
+    distributed run saves its checkpoint, a study terminates its workers), so it is put back; a SIGTERM that
+    comes while Ray starts, under Ray's handler, is handed to it after Ray is shut down. Without a handler of the
     caller's, Ray's stays.
     """
     callers_handler = signal.getsignal(signal.SIGTERM)
-    ray.init(**options)
-    if callable(callers_handler) and threading.current_thread() is threading.main_thread():
+    if not callable(callers_handler) or threading.current_thread() is not threading.main_thread():
+        ray.init(**options)
+        return
+    try:
+        ray.init(**options)
+    except SystemExit as exit_:
         signal.signal(signal.SIGTERM, callers_handler)
+        if exit_.code != signal.SIGTERM:
+            raise
+        ray.shutdown()  # what had started of the local cluster
+        callers_handler(signal.SIGTERM, None)
+        raise
+    signal.signal(signal.SIGTERM, callers_handler)

@@ -304,13 +304,15 @@ class _Run:
         for episode in report.episodes:
             if self.episodes_done >= stop_at:
                 break  # its transitions are stored; the run has all the episodes it asked for
-            self.episodes_done += 1
-            record = episode_record(self.episodes_done, episode.episode_return, episode.steps, self.total_steps,
-                                    episode.wall_seconds, self.stats)
+            record = episode_record(self.episodes_done + 1, episode.episode_return, episode.steps,
+                                    self.total_steps, episode.wall_seconds, self.stats)
             record.update(actor=episode.actor, updates=self.learner.updates,
                           samples_per_insert=self.limiter.achieved())
-            self.stats = UpdateStats()
             self.folder.append_episode(record)
+            # Counted once written: an interrupt before this point (whose checkpoint counts episodes_done) must
+            # not leave a checkpoint of more episodes than episodes.csv holds, which no resume could continue.
+            self.episodes_done += 1
+            self.stats = UpdateStats()
             self.display.show(record, self.folder.returns)
             if self.on_episode is not None:
                 self.on_episode(record)
