@@ -75,7 +75,7 @@ def test_the_report_normalizes_per_task_and_ranks_the_variants(tmp_path: Path) -
             runs.setdefault(task, {})[variant] = {
                 seed: write_run(tmp_path / f"{task}-{variant}-{seed}", [50, 50], [scale * level + seed] * 2)
                 for seed in range(3)}
-    summary = write_comparison_report(tmp_path, runs, 100, command="pe-ddpg study ...")
+    summary = write_comparison_report(tmp_path, runs, 100, command="pe-ddpg study ...", title="Two variants")
     easy = summary["per_task"]["easy"]
     assert easy["better"]["final_return"]["value"] == pytest.approx(2.0)  # 1 + mean of seeds 0, 1, 2
     iqm = summary["across_tasks"]["final_return"]
@@ -83,6 +83,7 @@ def test_the_report_normalizes_per_task_and_ranks_the_variants(tmp_path: Path) -
     assert iqm["better"]["iqm"] > 0.5 > iqm["worse"]["iqm"]
     assert iqm["worse"]["ci95"][1] < iqm["better"]["ci95"][0]
     text = (tmp_path / "comparison.md").read_text()
+    assert text.startswith("# Two variants\n\nCommand: `pe-ddpg study ...`")
     assert "| better |" in text and "IQM of normalized scores" in text
     assert json.loads((tmp_path / "comparison.json").read_text())["budget_steps"] == 100
     assert (tmp_path / "fig_easy.png").stat().st_size > 0 and (tmp_path / "fig_hard.png").stat().st_size > 0

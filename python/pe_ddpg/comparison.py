@@ -136,8 +136,10 @@ def _percentile_interval(draw: Callable[[int], np.ndarray], level: float) -> tup
 
 
 def write_comparison_report(root: Path, runs: Mapping[str, Mapping[str, Mapping[int, Path]]], budget_steps: int,
-                            *, command: str = "", seed: int = 0, missing: Sequence[str] = ()) -> dict[str, Any]:
-    """comparison.md, comparison.json and one figure per task, from ``runs[task][variant][seed]`` run folders.
+                            *, command: str = "", seed: int = 0, missing: Sequence[str] = (),
+                            title: str = "Prioritization variants compared") -> dict[str, Any]:
+    """comparison.md (headed ``title``), comparison.json and one figure per task, from ``runs[task][variant][seed]``
+    run folders.
 
     missing: the names of the study's runs that are not finished and not in ``runs``; a report with some is
     marked partial.
@@ -205,7 +207,7 @@ def write_comparison_report(root: Path, runs: Mapping[str, Mapping[str, Mapping[
                            "differences, 95% bootstrap over seeds, and the probability of improvement averaged over "
                            "tasks, 95% stratified bootstrap"}
     (root / "comparison.json").write_text(json.dumps(summary, indent=1))
-    (root / "comparison.md").write_text(_markdown(summary, tasks, variants))
+    (root / "comparison.md").write_text(_markdown(title, summary, tasks, variants))
     for task in tasks:
         _plot_task(root / f"fig_{_file_name(task)}.png", task, scores[task], budget_steps, rng)
     return summary
@@ -246,8 +248,8 @@ def _cell(entry: Mapping[str, Any], seeds: int, key: str = "value", signed: bool
     return f"{entry[key]:{form}} [{low:{form}}, {high:{form}}]"
 
 
-def _markdown(summary: Mapping[str, Any], tasks: list[str], variants: list[str]) -> str:
-    lines = ["# Prioritization variants compared", ""]
+def _markdown(title: str, summary: Mapping[str, Any], tasks: list[str], variants: list[str]) -> str:
+    lines = [f"# {title}", ""]
     if summary["command"]:
         lines += [f"Command: `{summary['command']}`", ""]
     lines += [f"Budget: {summary['budget_steps']:,} environment steps per run. Brackets: 95% bootstrap intervals "
