@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -120,6 +121,36 @@ def test_save_and_load_round_trip(tmp_path: pytest.TempPathFactory) -> None:
     batch = make_batch(seed=5)
     np.testing.assert_array_equal(loaded.update(batch).td_errors, agent.update(batch).td_errors)  # type: ignore[arg-type]
     np.testing.assert_array_equal(loaded.act(obs), agent.act(obs))
+
+
+@pytest.mark.parametrize("twin_critics", [False, True])
+def test_the_final_layers_start_small_or_as_the_hidden_ones(twin_critics: bool) -> None:
+    small = make_agent(seed=3, twin_critics=twin_critics)
+    fan_in = make_agent(seed=3, twin_critics=twin_critics, final_layer_init="fan_in")
+    assert fan_in.hyperparameters["final_layer_init"] == "fan_in"
+    networks = ["actor", "critic", *(["critic_2"] if twin_critics else [])]
+    for name in networks:
+        for layer in ("hidden1", "hidden2"):  # the same draws, the same bounds
+            torch.testing.assert_close(getattr(getattr(fan_in, name), layer).weight,
+                                       getattr(getattr(small, name), layer).weight, rtol=0, atol=0)
+        small_output, fan_in_output = getattr(small, name).output, getattr(fan_in, name).output
+        bound = 1.0 / np.sqrt(small_output.in_features)  # 1/sqrt(12) for the 16-12 networks here
+        for parameter in ("weight", "bias"):
+            drawn_small = getattr(small_output, parameter).detach()
+            drawn_fan_in = getattr(fan_in_output, parameter).detach()
+            assert drawn_small.abs().max() <= 3e-3 < drawn_fan_in.abs().max() <= bound
+            # One draw, scaled to each layer's bounds.
+            torch.testing.assert_close(drawn_fan_in, drawn_small * (bound / 3e-3), rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="final_layer_init must be one of lillicrap, fan_in; got 'zero'"):
+        make_agent(final_layer_init="zero")
+
+
+def test_an_agent_saved_before_final_layer_init_existed_loads_as_lillicrap(tmp_path: Path) -> None:
+    agent = make_agent()
+    state = agent.state_dict()
+    del state["hyperparameters"]["final_layer_init"]
+    torch.save(state, tmp_path / "old.pt")
+    assert Agent.load(tmp_path / "old.pt").hyperparameters == agent.hyperparameters
 
 
 class _Payload:

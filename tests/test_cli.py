@@ -65,6 +65,7 @@ def one_line_error(code: int, err: str, expected_code: int, message: str) -> Non
     (["--set", "max_episode_steps=0"], "max_episode_steps must be positive"),
     (["--set", "noise=pink"], "noise must be one of ou, gaussian"),
     (["--set", "weight_normalization=none"], "weight_normalization must be one of buffer, batch"),
+    (["--set", "final_layer_init=zero"], "final_layer_init must be one of lillicrap, fan_in"),
     (["--set", "tensorboard=maybe"], "cannot read 'maybe' as bool"),
     (["--set", "alpha=nan"], "alpha must be a finite number >= 0"),
     (["--set", "checkpoint_every=0"], "checkpoint_every must be positive"),

@@ -6,12 +6,13 @@ import csv
 import json
 import os
 import re
+import shutil
 from pathlib import Path
 
 import pytest
 from pe_ddpg import Config, ConfigError, preset, train
 from pe_ddpg.cli import main
-from pe_ddpg.study import RunSpec, StudyError, is_finished, run_path, run_study
+from pe_ddpg.study import RunSpec, StudyError, is_finished, run_path, run_study, steps_recorded
 
 TINY = {"episodes": 3, "max_episode_steps": 30, "hidden_sizes": (8, 8), "learning_starts": 10,
         "checkpoint_every": 1}
@@ -230,3 +231,27 @@ def test_an_interrupted_study_starts_no_queued_run_and_leaves_no_worker(tmp_path
     started = sorted(path.name for path in (tmp_path / "runs").iterdir())
     assert started[0] == "run0" and len(started) <= 2  # the first, and at most the one its worker took up next
     assert is_finished(run_path(tmp_path, "run0"), specs[0].config)
+
+
+BEYOND = Path(__file__).resolve().parent.parent / "results" / "beyond"
+
+
+@pytest.mark.skipif(not (BEYOND / "runs").is_dir(), reason="needs the repository's results/beyond")
+def test_the_committed_study_runs_are_still_recognized_as_finished(tmp_path: Path) -> None:
+    # A new setting, or a changed default, must leave every committed run of tools/beyond.sh's study finished:
+    # otherwise resuming the study would refuse it, or (before resume_refusal) redo it over the committed files.
+    committed = [run for run in sorted((BEYOND / "runs").iterdir())
+                 if (run / "config.json").exists() and steps_recorded(run) >= 100_000]
+    assert committed
+    shutil.copytree(BEYOND / "runs", tmp_path / "runs",
+                    ignore=shutil.ignore_patterns("checkpoints", ".lock", "tensorboard"))
+    code = main(["study", "--out", str(tmp_path), "--preset", "mujoco",
+                 "--tasks", "InvertedDoublePendulum-v5,Hopper-v5,HalfCheetah-v5", "--algos", "td3,pe-td3",
+                 "--prioritizations", "proportional,rank,lap,pal", "--seeds", "5", "--steps", "100000",
+                 "--report-only"])
+    assert code == 0
+    report = json.loads((tmp_path / "comparison.json").read_text())
+    scored = {f"{task}__{variant}__seed{seed:02d}" for task, by_variant in report["per_task"].items()
+              for variant, entry in by_variant.items() for seed in entry["seeds"]}
+    assert {run.name for run in committed} <= scored
+    assert not {run.name for run in committed} & set(report["missing_runs"])

@@ -282,6 +282,21 @@ def _pinned_torch() -> str:
     return next(pin.split("==")[1] for pin in pins if pin.startswith("torch=="))
 
 
+# The CPU on which this test last remade the committed runs bit for bit (2026-12-15), as /proc/cpuinfo names it.
+# An AMD EPYC (2026-12-18) rounds the matrix products differently from the first update on: the same rows to
+# about 1e-9 at first, the difference growing with the updates.
+REFERENCE_CPU = "Intel(R) Xeon(R) Processor"
+
+
+def _cpu_model() -> str:
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+    model = re.search(r"^model name\s*:\s*(.*)$", info, re.MULTILINE)
+    return model.group(1).strip() if model else ""
+
+
 @pytest.mark.skipif(torch.__version__.split("+")[0] != _pinned_torch() or platform.machine() != "x86_64",
                     reason="results/ were computed with requirements/cpu.txt's torch on x86-64; other builds round "
                            "differently")
@@ -289,10 +304,28 @@ def _pinned_torch() -> str:
 def test_the_committed_runs_still_come_out_of_the_code(tmp_path: Path, algo: str) -> None:
     """New learners and variants must leave DDPG's and PE-DDPG's results as they are: the first episodes of a run
     in results/, remade from its config.json (written before TD3, n-step returns and the other variants existed), are
-    its episodes.csv's rows to the last digit, the updates of episodes 6 and 7 included (learning starts at step
-    1,000). Bit for bit holds with the torch build that computed them (CI's); a CPU whose vector units round
-    differently could still differ in the last digits, and would then fail here without a change of ours."""
+    its episodes.csv's rows, the updates of episodes 5 to 7 included (learning starts at step 1,000).
+
+    To the last digit on the reference CPU. Elsewhere the vector units round the matrix products differently, and
+    the rows agree to rounding only: episodes 1-4 (random actions, no update) exactly, DDPG's 7 to 1e-4 relative,
+    PE-DDPG's to 1e-6 until its first updates have moved the priorities (episode 5) and in their returns after
+    that, since priorities that differ in the last digits draw other minibatches and its losses part (by 13% at
+    episode 7 on an AMD EPYC). A change of the algorithm moves the rows by far more."""
     committed = COMMITTED / f"{algo}-seed00"
     config = Config.from_dict(json.loads((committed / "config.json").read_text()))
     train(config, out=tmp_path / "run", progress=False, stop_after=7)
-    assert rows(tmp_path / "run") == rows(committed)[:7]
+    remade, reference = rows(tmp_path / "run"), rows(committed)[:7]
+    if _cpu_model() == REFERENCE_CPU:
+        assert remade == reference
+        return
+    assert remade[:4] == reference[:4]
+    assert [row.keys() for row in remade] == [row.keys() for row in reference]
+    for episode, (mine, theirs) in enumerate(zip(remade, reference, strict=True), start=1):
+        for column in ("episode", "steps", "total_steps", "beta"):
+            assert mine[column] == theirs[column]
+        close = list(mine) if algo == "ddpg" or episode <= 5 else ["return"]
+        tolerance = 1e-4 if algo == "ddpg" else 1e-6
+        for column in close:
+            if column not in ("episode", "steps", "total_steps", "beta"):
+                assert float(mine[column]) == pytest.approx(float(theirs[column]), rel=tolerance, nan_ok=True), \
+                    (episode, column)

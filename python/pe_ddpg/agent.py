@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from ._files import atomic_write
-from .config import Config, ConfigError, CriticLoss, Device, WeightNormalization
+from .config import Config, ConfigError, CriticLoss, Device, FinalLayerInit, WeightNormalization
 from .networks import Actor, Critic
 
 __all__ = ["Agent", "BatchLike", "UpdateResult"]
@@ -84,7 +84,8 @@ class Agent:
     """
 
     def __init__(self, obs_dim: int, act_dim: int, *, hidden_sizes: tuple[int, int] = (400, 300),
-                 critic_action_layer: int = 2, actor_lr: float = 1e-3, critic_lr: float = 1e-3,
+                 critic_action_layer: int = 2, final_layer_init: FinalLayerInit = "lillicrap",
+                 actor_lr: float = 1e-3, critic_lr: float = 1e-3,
                  critic_weight_decay: float = 0.0,
                  gamma: float = 0.99, tau: float = 5e-3, weight_normalization: WeightNormalization = "buffer",
                  twin_critics: bool = False, policy_delay: int = 1, target_noise: float = 0.0,
@@ -104,7 +105,8 @@ class Agent:
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         self.hyperparameters = {"obs_dim": obs_dim, "act_dim": act_dim, "hidden_sizes": tuple(hidden_sizes),
-                                "critic_action_layer": critic_action_layer, "actor_lr": actor_lr,
+                                "critic_action_layer": critic_action_layer,
+                                "final_layer_init": final_layer_init, "actor_lr": actor_lr,
                                 "critic_lr": critic_lr,
                                 "critic_weight_decay": critic_weight_decay, "gamma": gamma, "tau": tau,
                                 "weight_normalization": weight_normalization, "twin_critics": twin_critics,
@@ -120,12 +122,12 @@ class Agent:
         self.loss_alpha = loss_alpha
         self.updates = 0  # critic updates so far: the actor's delay counts them
         self.device = torch.device(device)
-        self.actor = Actor(obs_dim, act_dim, hidden_sizes).to(self.device)
-        self.critic = Critic(obs_dim, act_dim, hidden_sizes, critic_action_layer).to(self.device)
+        self.actor = Actor(obs_dim, act_dim, hidden_sizes, final_layer_init).to(self.device)
+        self.critic = Critic(obs_dim, act_dim, hidden_sizes, critic_action_layer, final_layer_init).to(self.device)
         # The second critic is made after the first, so one critic draws the
         # same initial weights from torch's RNG as DDPG always has.
-        self.critic_2 = (Critic(obs_dim, act_dim, hidden_sizes, critic_action_layer).to(self.device) if twin_critics
-                         else None)
+        self.critic_2 = (Critic(obs_dim, act_dim, hidden_sizes, critic_action_layer, final_layer_init).to(self.device)
+                         if twin_critics else None)
         self.actor_target = _frozen_copy(self.actor)
         self.critic_target = _frozen_copy(self.critic)
         self.critic_2_target = _frozen_copy(self.critic_2) if self.critic_2 is not None else None
@@ -144,7 +146,7 @@ class Agent:
     def from_config(cls, config: Config, obs_dim: int, act_dim: int) -> Agent:
         td3 = config.twin_delayed
         return cls(obs_dim, act_dim, hidden_sizes=config.hidden_sizes, critic_action_layer=config.critic_action_layer,
-                   actor_lr=config.actor_lr,
+                   final_layer_init=config.final_layer_init, actor_lr=config.actor_lr,
                    critic_lr=config.critic_lr, critic_weight_decay=config.critic_weight_decay,
                    gamma=config.gamma, tau=config.tau, weight_normalization=config.weight_normalization,
                    twin_critics=td3, policy_delay=config.policy_delay if td3 else 1,

@@ -27,6 +27,7 @@ Prioritization = Literal["proportional", "rank", "lap", "pal"]
 CriticLoss = Literal["mse", "huber", "pal"]
 NoiseKind = Literal["ou", "gaussian"]
 WeightNormalization = Literal["buffer", "batch"]
+FinalLayerInit = Literal["lillicrap", "fan_in"]
 Device = Literal["cpu", "cuda"]
 
 
@@ -87,6 +88,11 @@ class Config:
     critic_action_layer: int = 2
     """The critic's layer the action enters: 2, beside the first hidden layer's output (Lillicrap et al.'s DDPG, the
     thesis), or 1, with the observation (Fujimoto et al.'s TD3)."""
+
+    final_layer_init: FinalLayerInit = "lillicrap"
+    """How the output layers of actor and critic start: ``lillicrap``, uniform in +-3e-3 (Lillicrap et al., 2016),
+    so that the first actions and Q-values are near 0; or ``fan_in``, uniform in +-1/sqrt(fan-in) as the hidden
+    layers (PyTorch's default for a linear layer, which TD3's reference code and Stable-Baselines3 keep)."""
 
     actor_lr: float = 1e-3
     """Adam learning rate of the actor."""
@@ -234,6 +240,7 @@ class Config:
         _check_choice("prioritization", self.prioritization, Prioritization)
         _check_choice("noise", self.noise, NoiseKind)
         _check_choice("weight_normalization", self.weight_normalization, WeightNormalization)
+        _check_choice("final_layer_init", self.final_layer_init, FinalLayerInit)
         _check_choice("device", self.device, Device)
         for name in ("episodes", "batch_size", "buffer_size", "replay_period", "torch_threads",
                      "checkpoint_every", "keep_checkpoints", "policy_delay", "n_step"):

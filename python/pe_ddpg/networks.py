@@ -7,12 +7,15 @@ import math
 import torch
 from torch import nn
 
+from .config import FinalLayerInit
+
 __all__ = ["Actor", "Critic"]
 
 # Lillicrap et al.: the final layers start near zero (uniform in +-3e-3), so
-# that the first actions and Q-values are near zero; the hidden layers use
-# fan-in uniform initialization.
-_FINAL_LAYER_SCALE = 3e-3
+# that the first actions and Q-values are near zero ("lillicrap"); the hidden
+# layers, and with "fan_in" the final ones too, use fan-in uniform
+# initialization, the bounds of PyTorch's default for nn.Linear.
+_FINAL_LAYER_SCALE = {"lillicrap": 3e-3, "fan_in": None}
 
 
 def _fan_in_uniform(layer: nn.Linear, bound: float | None = None) -> nn.Linear:
@@ -22,14 +25,21 @@ def _fan_in_uniform(layer: nn.Linear, bound: float | None = None) -> nn.Linear:
     return layer
 
 
+def _final_layer(in_features: int, out_features: int, init: FinalLayerInit) -> nn.Linear:
+    if init not in _FINAL_LAYER_SCALE:
+        raise ValueError(f"final_layer_init must be one of {', '.join(_FINAL_LAYER_SCALE)}; got {init!r}")
+    return _fan_in_uniform(nn.Linear(in_features, out_features), _FINAL_LAYER_SCALE[init])
+
+
 class Actor(nn.Module):
     """mu(s): obs -> hidden -> hidden -> tanh, an action in [-1, 1]^act_dim."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, int]) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, int],
+                 final_layer_init: FinalLayerInit = "lillicrap") -> None:
         super().__init__()
         self.hidden1 = _fan_in_uniform(nn.Linear(obs_dim, hidden[0]))
         self.hidden2 = _fan_in_uniform(nn.Linear(hidden[0], hidden[1]))
-        self.output = _fan_in_uniform(nn.Linear(hidden[1], act_dim), _FINAL_LAYER_SCALE)
+        self.output = _final_layer(hidden[1], act_dim, final_layer_init)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         x = torch.relu(self.hidden1(obs))
@@ -41,7 +51,8 @@ class Critic(nn.Module):
     """Q(s, a): obs -> hidden, then [hidden, action] -> hidden -> one value per row (action_layer 2, Lillicrap et
     al.), or [obs, action] -> hidden -> hidden -> one value (action_layer 1, Fujimoto et al.'s TD3)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, int], action_layer: int = 2) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, int], action_layer: int = 2,
+                 final_layer_init: FinalLayerInit = "lillicrap") -> None:
         super().__init__()
         if action_layer not in (1, 2):
             raise ValueError(f"action_layer must be 1 or 2, got {action_layer!r}")
@@ -49,7 +60,7 @@ class Critic(nn.Module):
         first, second = (obs_dim + act_dim, hidden[0]) if action_layer == 1 else (obs_dim, hidden[0] + act_dim)
         self.hidden1 = _fan_in_uniform(nn.Linear(first, hidden[0]))
         self.hidden2 = _fan_in_uniform(nn.Linear(second, hidden[1]))
-        self.output = _fan_in_uniform(nn.Linear(hidden[1], 1), _FINAL_LAYER_SCALE)
+        self.output = _final_layer(hidden[1], 1, final_layer_init)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         if self.action_layer == 1:
