@@ -82,9 +82,8 @@ def importance_weights(priorities: np.ndarray, min_priority: float, beta: float)
     if beta == 0.0:
         return np.ones(len(priorities), dtype=np.float32)
     if beta == 1.0:
-        return (min_priority / priorities).astype(np.float32)
-    weights: np.ndarray = np.exp(beta * (np.log(min_priority) - np.log(priorities))).astype(np.float32)
-    return weights
+        return np.asarray(min_priority / priorities, dtype=np.float32)
+    return np.asarray(np.exp(beta * (np.log(min_priority) - np.log(priorities))), dtype=np.float32)
 
 
 @dataclass(frozen=True)
