@@ -33,11 +33,11 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=100_000)
     options = parser.parse_args()
 
-    # The cross-check writes its episodes.csv when its run has ended (SB3 records whole episodes only, so the
-    # last row ends before the budget); a study run is finished when its episodes reach the budget.
     def ours(study: Path, seed: int) -> Path:
         return study / "runs" / f"{options.task}__td3__seed{seed:02d}"
 
+    # The cross-check writes its episodes.csv when its run has ended (SB3 records whole episodes only, so the
+    # last row ends before the budget); a study run is finished when its episodes reach the budget.
     seeds = [seed for seed in range(100)
              if steps_recorded(ours(options.study, seed)) >= options.steps
              and (options.sb3 / f"{options.task}__seed{seed:02d}" / "episodes.csv").exists()]
