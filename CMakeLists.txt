@@ -11,6 +11,9 @@ endif()
 option(PE_DDPG_PYTHON "Build the Python extension pe_ddpg._core" ON)
 option(PE_DDPG_TESTS "Build the C++ engine tests (run them with ctest)" OFF)
 option(PE_DDPG_SANITIZE "Instrument with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
+# CI builds the extension with each compiler it has at -Werror; off by default, so that a newer compiler's new
+# warning never stops a user's install.
+option(PE_DDPG_WERROR "Fail the extension's build on any compiler warning" OFF)
 
 if(PE_DDPG_SANITIZE)
   add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
@@ -28,6 +31,9 @@ if(PE_DDPG_PYTHON)
   find_package(pybind11 CONFIG REQUIRED)
   python_add_library(_core MODULE cpp/bindings.cpp WITH_SOABI)
   target_link_libraries(_core PRIVATE pybind11::headers pe_ddpg_engine)
+  if(PE_DDPG_WERROR AND CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
+    target_compile_options(_core PRIVATE -Werror)
+  endif()
   install(TARGETS _core DESTINATION pe_ddpg)
 endif()
 

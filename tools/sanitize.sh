@@ -162,7 +162,8 @@ started=$(date +%s)
 status=0
 # From the repository root, for pyproject's pytest settings; python/ is not on
 # sys.path there, so `import pe_ddpg` finds the sanitized install.
-(cd "$ROOT" && run_sanitized "$VENV/bin/python" -m pytest -p no:cacheprovider --capture=sys -q "${tests[@]}" \
+# Both tiers: the long random programs of the slow tier are what finds memory errors.
+(cd "$ROOT" && run_sanitized "$VENV/bin/python" -m pytest -p no:cacheprovider --capture=sys -q -m "slow or not slow" "${tests[@]}" \
   ${pytest_args[@]+"${pytest_args[@]}"}) || status=$?
 echo "pytest: exit $status in $(seconds "$started") s"
 report_and_exit "$status"

@@ -1,0 +1,117 @@
+#!/usr/bin/env bash
+# The package as a user receives it, checked on this machine (CI runs it; so does the wheels workflow's sdist job):
+#   1. the sdist, holding what a build needs and nothing of a checkout's own (results, runs, build folders, venvs);
+#   2. a wheel built from that sdist alone, in an empty folder (a file the sdist lacks fails the build here);
+#   3. that wheel repaired by auditwheel to a manylinux tag, with no library outside the policy;
+#   4. the repaired wheel installed into a fresh venv with no compiler reachable, and the fast tier run against
+#      it from a folder outside the source tree, so that the tests import the installed package;
+#   5. the wheel builds cibuildwheel would make on each platform, against the list pyproject.toml intends.
+#
+#   tools/check_package.sh [FOLDER]     everything under FOLDER (default build/package-check), remade each time
+#
+# Extra arguments after FOLDER go to the fast tier's pytest. PYTHON picks the interpreter (default python3).
+set -euo pipefail
+
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+WORK=${1:-$ROOT/build/package-check}
+shift $(($# > 0 ? 1 : 0))
+PYTHON=${PYTHON:-python3}
+mkdir -p "$WORK"
+WORK=$(cd "$WORK" && pwd)
+case $WORK/ in "$ROOT"/build/*) ;; "$ROOT"/*) echo "check_package: $WORK is inside the source tree but not under build/" >&2; exit 2 ;; esac
+rm -rf "$WORK" && mkdir -p "$WORK"/{dist,unpacked,wheel,wheelhouse,outside}
+started=$SECONDS
+say() { echo "check_package: $* ($((SECONDS - started)) s)"; }
+
+"$PYTHON" -m venv "$WORK/tools"
+"$WORK/tools/bin/pip" install -q -r "$ROOT/requirements/package.txt"
+export PATH="$WORK/tools/bin:$PATH"  # auditwheel runs the patchelf installed beside it
+
+# 1. The sdist.
+"$WORK/tools/bin/python" -m build --sdist --outdir "$WORK/dist" "$ROOT" > "$WORK/sdist.log"
+sdist=$(ls "$WORK"/dist/*.tar.gz)
+"$WORK/tools/bin/python" - "$sdist" <<'PY'
+import sys
+import tarfile
+
+with tarfile.open(sys.argv[1]) as archive:
+    names = archive.getnames()
+top = names[0].split("/")[0]
+members = {name.removeprefix(top + "/") for name in names}
+needed = ["LICENSE", "README.md", "pyproject.toml", "CMakeLists.txt", "CHANGELOG.md", "cpp/bindings.cpp",
+          "cpp/sum_tree.hpp", "cpp/tests/CMakeLists.txt", "python/pe_ddpg/__init__.py", "python/pe_ddpg/_core.pyi",
+          "python/pe_ddpg/py.typed", "python/pe_ddpg/thesis_results.json", "tests/conftest.py"]
+missing = [name for name in needed if name not in members]
+unwanted = sorted({name.split("/")[0] for name in members
+                   if name.split("/")[0] in {"results", "runs", "build", "dist", ".venv", ".ci", ".git"}
+                   or "__pycache__" in name or name.endswith((".so", ".pyd"))})
+if missing or unwanted:
+    sys.exit(f"check_package: the sdist {sys.argv[1]} lacks {missing} and holds {unwanted}")
+print(f"check_package: the sdist holds the {len(needed)} files a build needs among {len(members)}, and no "
+      "results, runs, build folders or venvs")
+PY
+say "sdist $(basename "$sdist") checked"
+
+# 2. A wheel from the sdist alone.
+tar -xzf "$sdist" -C "$WORK/unpacked"
+"$WORK/tools/bin/python" -m build --wheel --outdir "$WORK/wheel" "$WORK"/unpacked/* > "$WORK/wheel.log"
+say "wheel built from the sdist"
+
+# 3. Repaired to a manylinux tag, with nothing outside the policy.
+"$WORK/tools/bin/auditwheel" repair --wheel-dir "$WORK/wheelhouse" "$WORK"/wheel/*.whl > "$WORK/repair.log"
+wheel=$(ls "$WORK"/wheelhouse/*.whl)
+case $(basename "$wheel") in
+  *-manylinux_*) ;;
+  *) echo "check_package: auditwheel made $(basename "$wheel"), not a manylinux wheel" >&2; exit 1 ;;
+esac
+"$WORK/tools/bin/auditwheel" show "$wheel" | tee "$WORK/show.log"
+"$WORK/tools/bin/python" - "$wheel" <<'PY'
+import sys
+import zipfile
+
+with zipfile.ZipFile(sys.argv[1]) as archive:
+    names = archive.namelist()
+licenses = [name for name in names if name.endswith("/LICENSE") and ".dist-info/" in name]
+typed = [name for name in names if name in ("pe_ddpg/py.typed", "pe_ddpg/_core.pyi")]
+grafted = [name for name in names if ".libs/" in name]  # libraries auditwheel copied in: ours needs none
+if not licenses or len(typed) != 2 or grafted:
+    sys.exit(f"check_package: the wheel has licence files {licenses}, typing files {typed}, grafted libraries "
+             f"{grafted}")
+PY
+say "repaired to $(basename "$wheel"): the licence and typing files in it, no library grafted"
+
+# 4. Installed with no compiler, the fast tier from outside the tree.
+"$PYTHON" -m venv "$WORK/venv"
+CC=false CXX=false "$WORK/venv/bin/pip" install -q --only-binary pe-ddpg -c "$ROOT/requirements/cpu.txt" \
+  "pe-ddpg[test] @ file://$wheel"
+cd "$WORK/outside"
+installed=$("$WORK/venv/bin/python" -c "import pe_ddpg; print(pe_ddpg.__file__)")
+case $installed in
+  "$WORK"/venv/*) ;;
+  *) echo "check_package: the tests would import $installed, not the installed wheel" >&2; exit 1 ;;
+esac
+"$WORK/venv/bin/pe-ddpg" --version
+say "installed into a fresh venv without a compiler"
+"$WORK/venv/bin/python" -m pytest "$ROOT/tests" -p no:cacheprovider "$@"
+say "the fast tier passed against the installed wheel"
+
+# 5. The builds cibuildwheel would make: CPython 3.10 to 3.14 on each platform's intended architectures.
+for platform_archs in "linux x86_64 aarch64" "macos arm64" "windows AMD64"; do
+  set -- $platform_archs
+  platform=$1
+  shift
+  listed=$(cd "$ROOT" && "$WORK/tools/bin/cibuildwheel" --print-build-identifiers --platform "$platform" | sort)
+  intended=$(for arch in "$@"; do for minor in 10 11 12 13 14; do
+    case $platform in
+      linux) echo "cp3$minor-manylinux_$arch" ;;
+      macos) echo "cp3$minor-macosx_$arch" ;;
+      windows) echo "cp3$minor-win_$(echo "$arch" | tr '[:upper:]' '[:lower:]')" ;;
+    esac
+  done; done | sort)
+  if [ "$listed" != "$intended" ]; then
+    echo "check_package: cibuildwheel would build, on $platform:" $listed "; intended:" $intended >&2
+    exit 1
+  fi
+  echo "check_package: cibuildwheel on $platform:" $listed
+done
+say "passed"
