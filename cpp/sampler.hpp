@@ -59,7 +59,7 @@ class UniformSampler {
 
 // Proportional prioritization (Schaul et al., 2016), as in the thesis: slot i is
 // drawn with probability P(i) = p_i / sum_k p_k, where p_i = (|delta_i| + eps)^alpha
-// is what the tree stores, and weighted by w_i = (N P(i))^-beta / max_j w_j.
+// is what the tree stores, and weighted by w_i = (N P(i))^-beta / max_j (N P(j))^-beta.
 //
 // With min_priority > 0 the tree stores p_i = max(|delta_i| + eps, min_priority)^alpha
 // instead: LAP's rule (Fujimoto et al., 2020, "An Equivalence between Loss

@@ -65,6 +65,7 @@ def test_a_resumed_run_equals_one_never_stopped(tmp_path: Path, algo: str) -> No
     assert rows(tmp_path / "parts") == rows(tmp_path / "whole")
 
 
+@pytest.mark.slow
 def test_resume_redoes_the_episodes_after_the_last_checkpoint(tmp_path: Path) -> None:
     config = preset("thesis", **{**FAST, "episodes": 4, "checkpoint_every": 2})
     train(config, out=tmp_path / "whole", progress=False)
@@ -109,18 +110,21 @@ def test_resume_refuses_a_checkpoint_past_the_budget(tmp_path: Path) -> None:
     assert rows(tmp_path / "run", drop=()) == before
 
 
-@pytest.mark.skipif(__import__("sys").platform == "win32", reason="runs are locked with flock, which Windows lacks")
 def test_a_run_being_written_by_another_process_is_refused(tmp_path: Path) -> None:
-    import fcntl
+    from pe_ddpg._lock import release, try_lock
 
     config = preset("thesis", **FAST)
     train(config, out=tmp_path / "run", progress=False, stop_after=1)
     before = rows(tmp_path / "run", drop=())
-    with (tmp_path / "run" / ".lock").open("ab") as other:  # another process's hold, as far as flock can tell
-        fcntl.flock(other.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    # The lock belongs to the open file (flock, msvcrt.locking), so another open of it stands for another process.
+    other = (tmp_path / "run" / ".lock").open("ab")
+    try:
+        assert try_lock(other)
         with pytest.raises(ConfigError, match="run is in use: another process is writing this run"):
             train(config, out=tmp_path / "run", progress=False, resume=True)
         assert rows(tmp_path / "run", drop=()) == before
+    finally:
+        release(other)
     # A run that fails before its first episode, in a folder that was there, takes its lock file with it.
     (tmp_path / "given").mkdir()
     with pytest.raises(RuntimeError, match="the plant's sensor failed"):
@@ -137,8 +141,11 @@ def test_a_run_being_written_by_another_process_is_refused(tmp_path: Path) -> No
     assert list((tmp_path / "fresh" / "runs").iterdir()) == []
     # Released, the run continues; and a finished run holds no lock.
     assert len(train(config, out=tmp_path / "run", progress=False, resume=True).returns) == 3
-    with (tmp_path / "run" / ".lock").open("ab") as again:
-        fcntl.flock(again.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    again = (tmp_path / "run" / ".lock").open("ab")
+    try:
+        assert try_lock(again)
+    finally:
+        release(again)
 
 
 def test_an_existing_run_is_not_overwritten(tmp_path: Path) -> None:
@@ -301,6 +308,7 @@ def _cpu_model() -> str:
                     reason="results/ were computed with requirements/cpu.txt's torch on x86-64; other builds round "
                            "differently")
 @pytest.mark.parametrize("algo", ["ddpg", "pe-ddpg"])
+@pytest.mark.slow
 def test_the_committed_runs_still_come_out_of_the_code(tmp_path: Path, algo: str) -> None:
     """New learners and variants must leave DDPG's and PE-DDPG's results as they are: the first episodes of a run
     in results/, remade from its config.json (written before TD3, n-step returns and the other variants existed), are

@@ -1,5 +1,7 @@
 """pe_ddpg: Prioritized-Experience DDPG with a C++ prioritized replay engine."""
 
+from importlib.metadata import version as _installed_version
+
 from .agent import Agent, UpdateResult
 from .buffers import (
     Batch,
@@ -8,14 +10,17 @@ from .buffers import (
     RankPrioritizedReplayBuffer,
     ReplayBuffer,
     load_buffer,
+    make_buffer,
 )
 from .checkpoint import CheckpointError
 from .config import PRESETS, Config, ConfigError, preset
 from .envs import make_env
 from .evaluate import Evaluation, evaluate, load_agent
-from .train import TrainResult, make_buffer, train
+from .run_folder import TrainResult
+from .train import train
 
-__version__ = "0.1.0"
+# pyproject.toml holds the one version; the installed metadata carries it here.
+__version__ = _installed_version("pe-ddpg")
 
 __all__ = [
     "PRESETS",

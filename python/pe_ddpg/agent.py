@@ -30,7 +30,9 @@ import copy
 import io
 import math
 import os
-from collections.abc import Iterable
+import sys
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Protocol, get_args
 
@@ -347,3 +349,26 @@ def _load_tensors(path: str | os.PathLike[str]) -> dict[str, Any]:
     except Exception as error:
         raise ValueError(f"{path}: not a readable pe_ddpg agent file ({type(error).__name__}: {error})") from None
     return state
+
+
+@contextmanager
+def torch_settings(threads: int, flush_denormals: bool | None) -> Iterator[None]:
+    """torch's process-wide settings for a run (its threads; flushing subnormals to zero unless None), put back as
+    they were when it ends: a library call must not leave the caller's floating-point state changed."""
+    threads_before, flushing_before = torch.get_num_threads(), _flushes_subnormals()
+    torch.set_num_threads(threads)
+    if flush_denormals is not None:
+        torch.set_flush_denormal(flush_denormals)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads_before)
+        if flush_denormals is not None:
+            torch.set_flush_denormal(flushing_before)
+
+
+def _flushes_subnormals() -> bool:
+    """Whether this thread's floating-point unit flushes subnormal results to zero (torch.set_flush_denormal sets
+    the flag that Python's own float arithmetic obeys too; torch has no getter)."""
+    smallest_normal = sys.float_info.min
+    return smallest_normal / 2.0 == 0.0

@@ -18,6 +18,7 @@ import numpy as np
 
 from . import _core
 from ._files import atomic_write
+from .config import Config, ConfigError
 
 __all__ = [
     "Batch",
@@ -26,6 +27,7 @@ __all__ = [
     "RankPrioritizedReplayBuffer",
     "ReplayBuffer",
     "load_buffer",
+    "make_buffer",
 ]
 
 Batch = _core.Batch
@@ -122,7 +124,7 @@ class PrioritizedReplayBuffer(_Persistence, _core.PrioritizedReplayBuffer):
     ``p_i = (|delta_i| + eps) ** alpha``; a new transition gets the priority of
     the largest ``|delta|`` seen so far (at least 1). A batch of B is stratified:
     ``[0, total)`` is cut into B equal ranges and one transition drawn from each.
-    Its importance weights are ``w_i = (N P(i)) ** -beta / max_j w_j`` with the
+    Its importance weights are ``w_i = (N P(i)) ** -beta / max_j (N P(j)) ** -beta`` with the
     maximum over the whole buffer, so every weight is at most 1 and beta = 0
     gives exactly 1.
 
@@ -160,7 +162,7 @@ class RankPrioritizedReplayBuffer(_Persistence, _core.RankPrioritizedReplayBuffe
     transition gets the largest ``|delta|`` seen so far (at least 1) and so
     rank 1. A batch of B is stratified over the ranks: the rank distribution is
     cut into B segments of equal probability and one transition drawn from each.
-    Its importance weights are ``w_i = (N P(i)) ** -beta / max_j w_j``, the
+    Its importance weights are ``w_i = (N P(i)) ** -beta / max_j (N P(j)) ** -beta``, the
     maximum over the whole buffer, which is ``(rank(i) / N) ** (alpha * beta)``:
     at most 1, and exactly 1 for beta = 0. Schaul et al. use ``alpha=0.7`` and
     ``beta`` annealed from 0.5 to 1 for this variant.
@@ -274,3 +276,23 @@ def _parse(data: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     if set(header["state"]) != set(_SCALARS):
         raise BufferFileError(f"header state has fields {sorted(header['state'])}, expected {sorted(_SCALARS)}")
     return header, arrays
+
+
+def make_buffer(config: Config, obs_dim: int, act_dim: int, seed: int, capacity: int | None = None) -> AnyBuffer:
+    """The replay buffer that makes the algorithm: uniform for DDPG, TD3 and PAL, else as ``prioritization`` says.
+
+    capacity: the slots (default buffer_size; a replay shard holds its part of it).
+    Raises ConfigError when the buffer cannot fit in the memory available.
+    """
+    capacity = config.buffer_size if capacity is None else capacity
+    try:
+        if not config.prioritized:
+            return ReplayBuffer(capacity, obs_dim, act_dim, seed=seed)
+        if config.prioritization == "rank":
+            return RankPrioritizedReplayBuffer(capacity, obs_dim, act_dim, alpha=config.alpha, seed=seed)
+        # LAP: the proportional buffer with every priority at least 1 (Fujimoto et al., 2020).
+        min_priority = 1.0 if config.prioritization == "lap" else 0.0
+        return PrioritizedReplayBuffer(capacity, obs_dim, act_dim, alpha=config.alpha,
+                                       eps=config.priority_eps, min_priority=min_priority, seed=seed)
+    except MemoryError as error:
+        raise ConfigError(f"buffer_size={config.buffer_size:_}: {error}") from None

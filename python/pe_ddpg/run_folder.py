@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import logging
@@ -10,20 +11,23 @@ import os
 import shutil
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from ._files import atomic_write
-from .checkpoint import set_aside_after
-from .config import Config, ConfigError
+from ._lock import release, try_lock
+from .checkpoint import Checkpoint, CheckpointError, CheckpointHeader, set_aside_after
+from .config import OUTPUT_SETTINGS, Config, ConfigError
 
-if sys.platform != "win32":
-    import fcntl
+if TYPE_CHECKING:
+    from .agent import Agent
 
 _log = logging.getLogger("pe_ddpg")
 
-__all__ = ["DISTRIBUTED_COLUMNS", "EPISODE_COLUMNS", "RunFolder", "default_run_path", "episode_columns",
-           "require_folder_path", "saved_config"]
+__all__ = ["DISTRIBUTED_COLUMNS", "EPISODE_COLUMNS", "RESUMABLE_CHANGES", "RunFolder", "TrainResult",
+           "default_run_path", "episode_columns", "require_folder_path", "require_resumable", "resume_refusal",
+           "saved_config"]
 
 EPISODE_COLUMNS = ("episode", "return", "steps", "total_steps", "wall_seconds", "td_abs_sum", "td_abs_std",
                    "critic_loss", "actor_loss", "beta")
@@ -33,13 +37,42 @@ EPISODE_COLUMNS = ("episode", "return", "steps", "total_steps", "wall_seconds", 
 # inserted transition achieved by then.
 DISTRIBUTED_COLUMNS = ("actor", "updates", "samples_per_insert")
 
+# Settings that may differ between a checkpoint and the run that resumes it:
+# they change how long the run goes on, what it writes, or where and how fast
+# it computes, not what it has computed up to the checkpoint.
+RESUMABLE_CHANGES = frozenset({"episodes", "steps", *OUTPUT_SETTINGS, "device", "actors", "ray_address",
+                               "weight_sync_every", "chunk_size", "ratio_tolerance", "learner_prefetch",
+                               "remote_timeout"})
+
+
+@dataclass
+class TrainResult:
+    """A finished (or stopped) run."""
+
+    run_dir: Path
+    config: Config
+    agent: Agent
+    episodes: list[dict[str, float]]
+    """One row per episode, as in episodes.csv."""
+    metrics: dict[str, float] = field(default_factory=dict)
+    """Totals of a distributed run (the learner's updates, the achieved samples per insert); empty otherwise."""
+
+    @property
+    def returns(self) -> list[float]:
+        return [row["return"] for row in self.episodes]
+
 
 def _remove_made(path: Path, created: Path | None, lock: IO[bytes] | None) -> None:
     """Remove the run folder ``path`` if making it created it, and the parents made with it (up to ``created``)
     while they are empty: other runs may have made their folders in them since. Without it, the lock file only.
-    Then release the lock: removed while still held, no other process holds that file (see _hold_lock)."""
+    Then release the lock: removed while still held, no other process holds that file (see _hold_lock). Windows
+    removes no file that is open, so there the lock is released first, and a lock file that another run has taken
+    meanwhile stays."""
+    if lock is not None and sys.platform == "win32":
+        release(lock)
+        lock = None
     if created is None:
-        if lock is not None:
+        with contextlib.suppress(PermissionError):  # Windows: another run holds it now
             (path / ".lock").unlink(missing_ok=True)
     else:
         shutil.rmtree(path, ignore_errors=True)
@@ -51,28 +84,25 @@ def _remove_made(path: Path, created: Path | None, lock: IO[bytes] | None) -> No
             except OSError:  # not empty: another run's folder is in it
                 break
     if lock is not None:
-        lock.close()
+        release(lock)
 
 
 def _hold_lock(folder: Path) -> IO[bytes] | None:
     """An exclusive lock on the run in ``folder`` (its .lock file), held while the returned file is open; ConfigError
     when another process holds it: two processes writing one run would interleave their rows and prune each other's
-    checkpoints. None where there is no flock (Windows; a file system without locks, which gets a warning): the run
-    is then not locked."""
-    if sys.platform == "win32":
-        return None
+    checkpoints. None on a file system without locks (with a warning): the run is then not locked."""
     lock_file = folder / ".lock"
     while True:
         handle = lock_file.open("ab")
         try:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.close()
-            raise ConfigError(f"{folder} is in use: another process is writing this run") from None
+            locked = try_lock(handle)
         except OSError as error:  # ENOLCK, EOPNOTSUPP: NFS without a lock daemon, some FUSE file systems
             handle.close()
             _log.warning("cannot lock %s (%s); the run goes on unlocked", folder, error.strerror or error)
             return None
+        if not locked:
+            handle.close()
+            raise ConfigError(f"{folder} is in use: another process is writing this run")
         # A holder that discards its run removes the file before letting go: a lock won on a removed file is
         # no lock on the run, so take the new file's.
         try:
@@ -80,7 +110,7 @@ def _hold_lock(folder: Path) -> IO[bytes] | None:
                 return handle
         except FileNotFoundError:
             pass
-        handle.close()
+        release(handle)
 
 
 def saved_config(path: Path) -> Config | None:
@@ -89,6 +119,56 @@ def saved_config(path: Path) -> Config | None:
         return Config.from_dict(json.loads((path / "config.json").read_text()))
     except (OSError, ValueError, TypeError):  # no run there, or not one of ours
         return None
+
+
+def require_resumable(path: Path, requested: Config, checkpoint: Checkpoint | None) -> None:
+    """CheckpointError unless a run with ``requested`` may continue the run in the folder ``path`` from
+    ``checkpoint``, its newest intact one (see :func:`resume_refusal`)."""
+    reason = resume_refusal(path, requested, checkpoint)
+    if reason is not None:
+        raise CheckpointError(reason)
+
+
+def resume_refusal(path: Path, requested: Config, checkpoint: Checkpoint | CheckpointHeader | None) -> str | None:
+    """Why a run with ``requested`` may not continue the run in the folder ``path``; None when it may.
+
+    From ``checkpoint``: the run that wrote it and ``requested`` must be one run (only RESUMABLE_CHANGES may
+    differ), and the checkpoint must not lie past ``requested``'s budget. Without a checkpoint every episode is
+    done again from the start, replacing episodes.csv: refused where the folder holds a run that computes other
+    episodes (another setting or budget), so that a changed setting never writes over results (committed runs
+    carry no checkpoints), or a config.json that cannot be read.
+    """
+    if checkpoint is not None:
+        incompatible = _incompatibility(checkpoint.config, requested)
+        if incompatible is not None:
+            return f"cannot resume from {checkpoint.path}: it was made with {incompatible}"
+        by_steps = requested.steps is not None
+        done = checkpoint.total_steps if by_steps else checkpoint.episodes_done
+        budget = requested.steps if requested.steps is not None else requested.episodes
+        unit = "steps" if by_steps else "episodes"
+        return (f"cannot resume from {checkpoint.path}: the run is {done} {unit} in, past this run's budget of "
+                f"{budget} {unit}") if done > budget else None
+    if not (path / "config.json").exists():
+        return None
+    saved = saved_config(path)
+    if saved is None:
+        return f"cannot resume {path}: its config.json cannot be read, so whose run it holds is unknown"
+    differences = requested.computed_differences(saved)
+    if not differences:
+        return None
+    made = ", ".join(f"{key}={getattr(saved, key)!r} (this run: {getattr(requested, key)!r})" for key in differences)
+    return f"cannot resume {path}: it holds a run made with {made} and no checkpoint to go on from"
+
+
+def _incompatibility(saved: Config, requested: Config) -> str | None:
+    """The settings, beyond RESUMABLE_CHANGES, in which the run of ``saved`` and ``requested`` differ; None if none."""
+    differences = [f"{key}={value!r} (this run: {getattr(requested, key)!r})"
+                   for key, value in saved.to_dict().items()
+                   if key not in RESUMABLE_CHANGES and value != getattr(requested, key)]
+    if (saved.actors is None) != (requested.actors is None):
+        differences.append(f"actors={saved.actors!r} (this run: {requested.actors!r}): a single-process run and "
+                           "a distributed one keep their replay differently")
+    return ", ".join(differences) if differences else None
 
 
 def episode_columns(config: Config) -> tuple[str, ...]:
@@ -178,7 +258,7 @@ class RunFolder:
         if self._tensorboard is not None:
             self._tensorboard.close()
         if self._lock is not None:
-            self._lock.close()  # closing the file releases its lock
+            release(self._lock)
             self._lock = None
 
     def _rewrite(self, rows: list[dict[str, float]]) -> None:

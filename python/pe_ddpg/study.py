@@ -26,8 +26,8 @@ from typing import Any
 from .checkpoint import newest_header
 from .config import Config, ConfigError
 from .progress import StudyProgress, progress_style
-from .run_folder import saved_config
-from .train import resume_refusal, train
+from .run_folder import resume_refusal, saved_config
+from .train import train
 
 __all__ = ["PUBLISHED_SETTINGS", "RunSpec", "StudyError", "comparison_specs", "episodes_recorded", "is_finished",
            "link_finished_runs", "run_path", "run_study", "steps_recorded", "variant_of"]
@@ -154,7 +154,7 @@ def run_study(specs: list[RunSpec], root: Path, *, workers: int, progress: bool 
     ray_address: run them as Ray tasks on that cluster instead, one per CPU it has ("auto", host:port,
         ray://host:port); a task that dies with its worker or node is run again, from its last checkpoint.
     Raises StudyError listing the runs that failed (after the others finish); ConfigError, before any run
-    starts, for two runs of one name or a run that train could not resume (pe_ddpg.train.resume_refusal: a run
+    starts, for two runs of one name or a run that train could not resume (pe_ddpg.run_folder.resume_refusal: a run
     folder holding a run of other settings would be written over, or two runs mixed in one).
     """
     if workers < 1:

@@ -26,14 +26,13 @@ from ray.actor import ActorHandle
 from ray.exceptions import RayActorError, RayError, RayTaskError
 
 from ..agent import Agent
-from ..buffers import load_buffer
+from ..buffers import load_buffer, make_buffer
 from ..checkpoint import Checkpoint, CheckpointError, read_checkpoint, read_newest_intact, shard_file, write_checkpoint
 from ..config import Config, ConfigError
 from ..envs import episode_step_limit, flat_sizes, make_env
 from ..progress import RunProgress, progress_style
-from ..run_folder import RunFolder, default_run_path
+from ..run_folder import RunFolder, TrainResult, default_run_path, require_resumable
 from ..stats import BetaSchedule, UpdateStats, episode_record
-from ..train import TrainResult, make_buffer, require_resumable
 from . import init_ray
 from .actor import RolloutActor, RolloutReport, Weights
 from .learner import Learner, ShardedReplay

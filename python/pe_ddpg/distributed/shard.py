@@ -19,9 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..buffers import AnyBuffer, PrioritizedReplayBuffer, RankPrioritizedReplayBuffer, ReplayBuffer
+from ..buffers import AnyBuffer, PrioritizedReplayBuffer, RankPrioritizedReplayBuffer, ReplayBuffer, make_buffer
 from ..config import Config, ConfigError
-from ..train import make_buffer
 
 __all__ = ["Chunk", "PriorityUpdate", "ReplayShard", "ShardBatch", "ShardStatus", "shard_capacity"]
 
