@@ -1,4 +1,4 @@
-"""Shared set-up for the buffer tests: the hypothesis profiles.
+"""Shared set-up: the signal dispositions every test's children start with, and the hypothesis profiles.
 
 Hypothesis profiles (choose with the environment variable HYPOTHESIS_PROFILE):
   ci    (default) bounded: 50 examples, 30 steps per state-machine run, fixed seed
@@ -9,8 +9,18 @@ Hypothesis profiles (choose with the environment variable HYPOTHESIS_PROFILE):
 from __future__ import annotations
 
 import os
+import signal
 
 from hypothesis import HealthCheck, settings
+
+# A background job of a non-interactive shell (`nohup python -m pytest &`) starts with SIGINT ignored, and an
+# ignored signal stays ignored across exec: every run a test started would then be deaf to the Ctrl-C it sends.
+# A handled signal is reset to its default in a child, so the suite handles SIGINT (and SIGTERM) as Python does
+# by default, whatever it was started with; pytest-xdist's workers import this file too.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+if signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 # Long state-machine programs are big inputs by nature; that is not a problem here.
 SUPPRESSED = [HealthCheck.too_slow, HealthCheck.large_base_example, HealthCheck.data_too_large]

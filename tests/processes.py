@@ -1,8 +1,32 @@
-"""The processes a test started, read from /proc: what "no process left running" counts (Ray's, a study's workers)."""
+"""The processes a test starts: started so that they end with the test, and counted from /proc (what "no process
+left running" counts: Ray's, a study's workers)."""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
+import subprocess
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
+
+
+@contextlib.contextmanager
+def child_process(command: list[str], **options: Any) -> Iterator[subprocess.Popen[str]]:
+    """``command`` started in a process group of its own, ended with that whole group when the block ends, however
+    it ends (a failed assertion, a timeout). Its signal dispositions are the defaults (tests/conftest.py sees to
+    that for every child); text pipes where ``options`` ask for pipes."""
+    child = subprocess.Popen(command, start_new_session=True, text=True, **options)
+    try:
+        yield child
+    finally:
+        if hasattr(os, "killpg"):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(child.pid, signal.SIGKILL)  # the group: what it started lives on after it
+        else:
+            child.kill()
+        child.communicate()
 
 
 def descendants(root: int) -> dict[int, str]:

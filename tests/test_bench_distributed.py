@@ -13,6 +13,9 @@ from pathlib import Path
 import pytest
 from pe_ddpg import Config
 
+# The slow tier (python -m pytest -m slow): a benchmark's script run end to end.
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "bench" / "distributed_bench.py"
 

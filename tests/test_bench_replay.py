@@ -20,6 +20,9 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "bench" / "replay_bench.py"
 OPS = {"add", "extend", "sample", "update", "step"}
 
+# The slow tier (python -m pytest -m slow): a benchmark's script run end to end.
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess[str], dict, Path]:

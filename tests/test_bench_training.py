@@ -13,10 +13,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "bench" / "training_bench.py"
 
 
+@pytest.mark.slow  # the slow tier: a benchmark's script run end to end
 def test_training_bench_measures_both_algorithms(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, str(SCRIPT), "--steps", "200", "--warmup", "200", "--rounds", "1",
                            "--out", str(tmp_path)], capture_output=True, text=True, timeout=600, cwd=ROOT)

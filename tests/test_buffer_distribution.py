@@ -131,6 +131,7 @@ def test_sampled_frequencies_match_p_alpha(name, draws):
 
 
 @pytest.mark.parametrize("draws", DRAWS)
+@pytest.mark.slow
 def test_chisquare_detects_a_wrong_distribution(draws):
     """The test above has power: the same draws reject slightly wrong distributions."""
     buf, model = scenario_partly_filled(seed=7)

@@ -459,6 +459,7 @@ def test_too_large_for_memory(kind, capacity, obs_shape):
         kind(capacity, obs_shape, 1)
 
 
+@pytest.mark.slow
 def test_astronomical_capacity_is_a_memory_error_not_a_hang():
     """Capacities past 4**31 once sent the sum tree's depth computation into an
     endless loop (4**d overflowed); they must fail fast with MemoryError. Run in

@@ -22,6 +22,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import event, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
@@ -398,4 +399,5 @@ class BufferMachine(RuleBasedStateMachine):
 
 # The profile loaded in tests/conftest.py (max_examples, stateful_step_count) applies.
 BufferMachine.TestCase.settings = settings(deadline=None)
-TestBufferMachine = BufferMachine.TestCase
+# The slow tier (python -m pytest -m slow): long random programs against the reference model.
+TestBufferMachine = pytest.mark.slow(BufferMachine.TestCase)

@@ -12,6 +12,7 @@ continue identically.
 
 from __future__ import annotations
 
+import pytest
 from hypothesis import event, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import initialize
@@ -51,4 +52,5 @@ class VariantMachine(BufferMachine):
 
 # The profile loaded in tests/conftest.py (max_examples, stateful_step_count) applies.
 VariantMachine.TestCase.settings = settings(deadline=None)
-TestVariantMachine = VariantMachine.TestCase
+# The slow tier (python -m pytest -m slow): long random programs against the reference model.
+TestVariantMachine = pytest.mark.slow(VariantMachine.TestCase)

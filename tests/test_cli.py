@@ -18,7 +18,7 @@ from pe_ddpg.checkpoint import latest_checkpoint
 from pe_ddpg.cli import main
 from pe_ddpg.progress import RunProgress
 from pe_ddpg.study import steps_recorded
-from processes import alive, descendants
+from processes import alive, child_process, descendants
 
 
 def run_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
@@ -112,6 +112,7 @@ def test_list_settings_shows_every_field_with_its_doc(capsys: pytest.CaptureFixt
     assert "alpha = 0.6" in out
 
 
+@pytest.mark.slow
 def test_python_dash_m_runs_the_command() -> None:
     done = subprocess.run([sys.executable, "-m", "pe_ddpg", "--help"], capture_output=True, text=True, check=False)
     assert done.returncode == 0 and "train" in done.stdout and "evaluate" in done.stdout
@@ -397,6 +398,7 @@ def test_progress_in_a_log_is_a_plain_line_every_10_episodes_and_30_seconds(
     assert code == 0 and err == ""
 
 
+@pytest.mark.slow
 def test_a_study_in_a_log_reports_finished_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, _, err = run_cli(["reproduce", "--out", str(tmp_path / "s"), "--seeds", "1", "--episodes", "2",
                               "--workers", "1", "--set", "max_episode_steps=5", "--set", "hidden_sizes=8,8",
@@ -407,6 +409,7 @@ def test_a_study_in_a_log_reports_finished_runs(tmp_path: Path, capsys: pytest.C
     assert sorted(line.split(":")[0] for line in lines[1:]) == ["finished ddpg-seed00", "finished pe-ddpg-seed00"]
 
 
+@pytest.mark.slow
 def test_a_study_on_a_step_budget_counts_steps(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, _, err = run_cli(["study", "--out", str(tmp_path / "s"), "--tasks", "Pendulum-v1", "--preset", "default",
                             "--steps", "60", "--seeds", "1", "--workers", "1", "--set", "max_episode_steps=20",
@@ -417,25 +420,53 @@ def test_a_study_on_a_step_budget_counts_steps(tmp_path: Path, capsys: pytest.Ca
     assert lines[-1].split(": ")[1].startswith("runs 2/2  steps 120/120  ")
 
 
+@pytest.mark.skipif(sys.platform == "win32", reason="Windows has no SIGINT to send to another process")
 def test_ctrl_c_exits_130_in_one_line_and_the_run_resumes(tmp_path: Path) -> None:
     run = tmp_path / "run"
-    child = subprocess.Popen([sys.executable, "-m", "pe_ddpg", "train", "--episodes", "1000", "--out", str(run),
-                              *TINY], stderr=subprocess.PIPE, text=True)
+    command = [sys.executable, "-m", "pe_ddpg", "train", "--episodes", "1000", "--out", str(run), *TINY]
+    with child_process(command, stderr=subprocess.PIPE) as child:
+        _wait_for_a_checkpoint(child, run)
+        child.send_signal(signal.SIGINT)
+        _, err = child.communicate(timeout=60)
+    assert child.returncode == 130
+    assert err == "pe-ddpg: interrupted (a run continues from its last checkpoint with --resume)\n"
+    done = subprocess.run([sys.executable, "-m", "pe_ddpg", "train", "--episodes", "3", "--out", str(run),
+                           "--resume", *TINY], capture_output=True, text=True, check=False, timeout=120)
+    assert done.returncode == 0 and "3 episodes" in done.stdout, done.stderr
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="a POSIX shell's trap sets the ignored SIGINT")
+def test_a_run_started_with_sigint_ignored_keeps_ignoring_it_and_sigterm_still_ends_it(tmp_path: Path) -> None:
+    # As a background job of a non-interactive shell (`pe-ddpg train &` in a script, nohup) starts: the Unix
+    # convention is that such a job does not answer Ctrl-C, meant for the foreground; SIGTERM still stops it.
+    run = tmp_path / "run"
+    command = ["sh", "-c", 'trap "" INT; exec "$0" "$@"', sys.executable, "-m", "pe_ddpg", "train",
+               "--episodes", "1000", "--out", str(run), *TINY]
+    with child_process(command, stderr=subprocess.PIPE) as child:
+        _wait_for_a_checkpoint(child, run)
+        child.send_signal(signal.SIGINT)
+        steps = steps_recorded(run)
+        deadline = time.monotonic() + 60
+        while steps_recorded(run) < steps + 40:  # two more episodes of 20 steps: it went on
+            assert child.poll() is None, child.communicate()[1]
+            assert time.monotonic() < deadline, "the run stopped learning after SIGINT"
+            time.sleep(0.05)
+        child.send_signal(signal.SIGTERM)
+        _, err = child.communicate(timeout=60)
+    assert child.returncode == 143
+    assert err == "pe-ddpg: terminated (a run continues from its last checkpoint with --resume)\n"
+
+
+def _wait_for_a_checkpoint(child: subprocess.Popen[str], run: Path) -> None:
     deadline = time.monotonic() + 120
     while latest_checkpoint(run / "checkpoints") is None:
         assert child.poll() is None and time.monotonic() < deadline, "the run never wrote a checkpoint"
         time.sleep(0.05)
-    child.send_signal(signal.SIGINT)
-    _, err = child.communicate(timeout=60)
-    assert child.returncode == 130
-    assert err == "pe-ddpg: interrupted (a run continues from its last checkpoint with --resume)\n"
-    done = subprocess.run([sys.executable, "-m", "pe_ddpg", "train", "--episodes", "3", "--out", str(run),
-                           "--resume", *TINY], capture_output=True, text=True, check=False)
-    assert done.returncode == 0 and "3 episodes" in done.stdout, done.stderr
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the study's processes from /proc")
 @pytest.mark.parametrize("whole_group", [False, True], ids=["the-study-alone", "every-process"])
+@pytest.mark.slow
 def test_sigterm_ends_a_studys_workers_too_and_its_runs_resume(tmp_path: Path, whole_group: bool) -> None:
     study = tmp_path / "study"
     # Pendulum's 200-step episodes, two seeds on two workers: both runs are under way when the signal comes.
@@ -443,10 +474,9 @@ def test_sigterm_ends_a_studys_workers_too_and_its_runs_resume(tmp_path: Path, w
                "--algos", "ddpg", "--seeds", "2", "--workers", "2", "--steps", "2000", "--preset", "thesis",
                "--set", "hidden_sizes=8,8", "--set", "learning_starts=5", "--set", "checkpoint_every=1", "--quiet"]
     runs = [study / "runs" / f"Pendulum-v1__ddpg__seed{seed:02d}" for seed in range(2)]
-    child = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, start_new_session=True)
     started: dict[int, str] = {}
     deadline = time.monotonic() + 180
-    try:
+    with child_process(command, stderr=subprocess.PIPE) as child:
         while not all(latest_checkpoint(run / "checkpoints") for run in runs):
             assert child.poll() is None and time.monotonic() < deadline, "the runs never wrote a checkpoint"
             started.update(descendants(child.pid))
@@ -460,20 +490,17 @@ def test_sigterm_ends_a_studys_workers_too_and_its_runs_resume(tmp_path: Path, w
             child.send_signal(signal.SIGTERM)  # the study's process alone, as kill or a process manager sends it
         # (Workers left running would keep the stderr pipe open: this would time out.)
         _, err = child.communicate(timeout=120)
-    finally:
-        if child.poll() is None:
-            os.killpg(child.pid, signal.SIGKILL)
-    assert child.returncode == 143, err
-    assert err == "pe-ddpg: terminated (a run continues from its last checkpoint with --resume)\n"
-    spawned = [pid for pid, line in started.items() if "multiprocessing.spawn" in line]
-    assert len(spawned) >= 3, started  # two workers and the manager serving their progress queue
-    # multiprocessing's resource tracker ends on its own once the study's process has gone: a moment later.
-    left = {pid: line for pid, line in started.items() if alive(pid)}
-    gone_by = time.monotonic() + 30
-    while left and time.monotonic() < gone_by:
-        time.sleep(0.1)
-        left = {pid: line for pid, line in left.items() if alive(pid)}
-    assert left == {}
+        assert child.returncode == 143, err
+        assert err == "pe-ddpg: terminated (a run continues from its last checkpoint with --resume)\n"
+        spawned = [pid for pid, line in started.items() if "multiprocessing.spawn" in line]
+        assert len(spawned) >= 3, started  # two workers and the manager serving their progress queue
+        # multiprocessing's resource tracker ends on its own once the study's process has gone: a moment later.
+        left = {pid: line for pid, line in started.items() if alive(pid)}
+        gone_by = time.monotonic() + 30
+        while left and time.monotonic() < gone_by:
+            time.sleep(0.1)
+            left = {pid: line for pid, line in left.items() if alive(pid)}
+        assert left == {}
     assert all(0 < steps_recorded(run) < 2000 for run in runs)
     done = subprocess.run(command, capture_output=True, text=True, check=False, timeout=300)
     assert done.returncode == 0, done.stderr

@@ -150,6 +150,7 @@ def test_variants_get_their_published_settings_unless_fixed() -> None:
     assert fixed[0].config.alpha == 0.5
 
 
+@pytest.mark.slow
 def test_a_tiny_study_runs_resumably_and_writes_its_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "study"
     args = ["study", "--out", str(out), "--tasks", "Pendulum-v1,MountainCarContinuous-v0", "--algos", "td3,pe-td3",

@@ -98,6 +98,7 @@ def _filled_shards(config: Config, sizes: list[int], rng: np.random.Generator) -
     return handles, single
 
 
+@pytest.mark.slow
 def test_a_batch_over_shards_is_the_batch_of_one_buffer_holding_them_all() -> None:
     config = preset("default", actors=1, shards=3, buffer_size=3000)
     sizes = [1000, 250, 700]  # unequal, so the shards' totals differ
@@ -136,6 +137,7 @@ def test_a_batch_over_shards_is_the_batch_of_one_buffer_holding_them_all() -> No
         ray.kill(handle)
 
 
+@pytest.mark.slow
 def test_uniform_shards_sample_every_transition_alike() -> None:
     config = preset("default", algo="ddpg", actors=1, shards=2, buffer_size=2000)
     handles, _ = _filled_shards(config, [600, 150], np.random.default_rng(3))
@@ -174,6 +176,7 @@ def test_a_prefetching_learner_keeps_up_with_actors_held_closer_than_its_prefetc
     assert result.metrics["samples_per_insert"] <= 0.25
 
 
+@pytest.mark.slow
 def test_two_actors_and_two_shards_learn_and_write_episodes_and_checkpoints(tmp_path: Path) -> None:
     # Target: a random policy scores about -17 an episode, mu(s) = s scores 0; 40 episodes (1000 steps) learn it.
     config = preset("default", **{**FAST, "env_id": "toy_envs:PeDdpgTest/Target-v0", "episodes": 40,
@@ -203,6 +206,7 @@ def test_two_actors_and_two_shards_learn_and_write_episodes_and_checkpoints(tmp_
 _CAP = 200
 
 
+@pytest.mark.slow
 def test_a_killed_actor_is_restarted_and_the_run_goes_on(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     killed: dict[str, float] = {}
     actors_after: set[int] = set()
@@ -237,6 +241,7 @@ def test_a_killed_actor_is_restarted_and_the_run_goes_on(tmp_path: Path, caplog:
     assert int(table[-1]["updates"]) > int(table[int(killed["ray.kill"]) - 1]["updates"])
 
 
+@pytest.mark.slow
 def test_a_killed_shard_is_reported_and_comes_back_from_the_last_checkpoint(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     seen: dict[str, int] = {}
@@ -275,6 +280,7 @@ def test_a_killed_shard_is_reported_and_comes_back_from_the_last_checkpoint(
     assert before < after
 
 
+@pytest.mark.slow
 def test_actors_store_n_step_transitions(tmp_path: Path) -> None:
     # Count: state t, reward t + 1, truncated at 10 steps; each stored row can be checked on its own.
     config = preset("default", **{**FAST, "env_id": "toy_envs:PeDdpgTest/Count-v0", "max_episode_steps": None,
@@ -294,6 +300,7 @@ def test_actors_store_n_step_transitions(tmp_path: Path) -> None:
     assert np.all(np.diff(counts) <= 0) and counts[-1] >= 12, counts
 
 
+@pytest.mark.slow
 def test_an_environment_that_raises_ends_the_run_with_its_error(tmp_path: Path) -> None:
     # Retrying would raise again: the run stops, as a single-process run does, and leaves no actor or shard.
     config = preset("default", **{**FAST, "env_id": "toy_envs:PeDdpgTest/Broken-v0", "episodes": 10})
@@ -306,6 +313,7 @@ def test_an_environment_that_raises_ends_the_run_with_its_error(tmp_path: Path) 
     assert ray.util.list_named_actors() == []
 
 
+@pytest.mark.slow
 def test_resume_brings_back_every_stored_transition(tmp_path: Path) -> None:
     config = preset("default", **FAST, episodes=10)
     train(config, out=tmp_path / "run", progress=False, stop_after=4)
@@ -328,6 +336,7 @@ def test_resume_brings_back_every_stored_transition(tmp_path: Path) -> None:
 
 # ---------------------------------------------------------------- joining a cluster
 
+@pytest.mark.slow
 def test_train_reproduce_and_study_join_a_running_cluster_by_its_address(tmp_path: Path) -> None:
     address = ray.get_runtime_context().gcs_address  # this module's cluster, on 127.0.0.1
     assert address.startswith("127.0.0.1:")

@@ -21,7 +21,7 @@ from pe_ddpg.distributed import init_ray
 from pe_ddpg.distributed.actor import actor_sigma
 from pe_ddpg.distributed.rate_limiter import SampleToInsertRatio
 from pe_ddpg.distributed.shard import shard_capacity
-from processes import alive, descendants
+from processes import alive, child_process, descendants
 from test_cli import TINY, one_line_error, run_cli
 
 DISTRIBUTED = ["--actors", "2", "--shards", "2", "--set", "chunk_size=10", "--set", "remote_timeout=45",
@@ -172,7 +172,11 @@ class _RayStartingUp(types.ModuleType):
         self.calls.append("shutdown")
 
 
-@pytest.mark.parametrize("sigterm_while_starting", [False, True])
+@pytest.mark.parametrize("sigterm_while_starting", [
+    False,
+    pytest.param(True, marks=pytest.mark.skipif(sys.platform == "win32", reason="on Windows, os.kill ends the process "
+                                                "at once, with no handler")),
+])
 def test_ray_init_keeps_the_callers_sigterm_handler(sigterm_while_starting: bool) -> None:
     calls: list[str] = []
 
@@ -206,6 +210,7 @@ def test_ray_init_keeps_the_callers_sigterm_handler(sigterm_while_starting: bool
     # would exit it without the run's checkpoint.
     (lambda pid: os.kill(pid, signal.SIGTERM), 143, "terminated"),
 ], ids=["ctrl-c", "sigterm"])
+@pytest.mark.slow
 def test_a_stop_writes_a_checkpoint_and_leaves_no_ray_process_running(
         tmp_path: Path, stop: Callable[[int], None], code: int, said: str) -> None:
     pytest.importorskip("ray")
@@ -213,10 +218,9 @@ def test_a_stop_writes_a_checkpoint_and_leaves_no_ray_process_running(
     # No periodic checkpoint: the one found afterwards is Ctrl-C's.
     command = [sys.executable, "-m", "pe_ddpg", "train", "--episodes", "100000", "--out", str(run),
                "--set", "checkpoint_every=100000", *DISTRIBUTED]
-    child = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, start_new_session=True)
     started: dict[int, str] = {}
     deadline = time.monotonic() + 180
-    try:
+    with child_process(command, stderr=subprocess.PIPE) as child:
         while _episodes(run) < 5:
             assert child.poll() is None and time.monotonic() < deadline, "the run never finished 5 episodes"
             started.update(descendants(child.pid))
@@ -224,24 +228,21 @@ def test_a_stop_writes_a_checkpoint_and_leaves_no_ray_process_running(
         started.update(descendants(child.pid))
         stop(child.pid)
         _, err = child.communicate(timeout=120)
-    finally:
-        if child.poll() is None:
-            child.kill()
-    assert child.returncode == code, err
-    assert err.endswith(f"pe-ddpg: {said} (a run continues from its last checkpoint with --resume)\n"), err
-    ray_processes = {pid: command for pid, command in started.items()
-                     if "raylet" in command or "gcs_server" in command or command.startswith("ray::")}
-    commands = " ".join(ray_processes.values())
-    assert "raylet" in commands and "gcs_server" in commands and "RolloutActor" in commands, started
-    # The local cluster is on the loopback address only.
-    assert "--node_ip_address=127.0.0.1 " in commands and "--node-ip-address=127.0.0.1 " in commands, commands
-    # Ray's workers end on their own once the raylet has gone (SIGTERM signals the driver alone): soon after.
-    left = {pid: command for pid, command in ray_processes.items() if alive(pid)}
-    gone_by = time.monotonic() + 30
-    while left and time.monotonic() < gone_by:
-        time.sleep(0.2)
-        left = {pid: command for pid, command in left.items() if alive(pid)}
-    assert left == {}, left
+        assert child.returncode == code, err
+        assert err.endswith(f"pe-ddpg: {said} (a run continues from its last checkpoint with --resume)\n"), err
+        ray_processes = {pid: command for pid, command in started.items()
+                         if "raylet" in command or "gcs_server" in command or command.startswith("ray::")}
+        commands = " ".join(ray_processes.values())
+        assert "raylet" in commands and "gcs_server" in commands and "RolloutActor" in commands, started
+        # The local cluster is on the loopback address only.
+        assert "--node_ip_address=127.0.0.1 " in commands and "--node-ip-address=127.0.0.1 " in commands, commands
+        # Ray's workers end on their own once the raylet has gone (SIGTERM signals the driver alone): soon after.
+        left = {pid: command for pid, command in ray_processes.items() if alive(pid)}
+        gone_by = time.monotonic() + 30
+        while left and time.monotonic() < gone_by:
+            time.sleep(0.2)
+            left = {pid: command for pid, command in left.items() if alive(pid)}
+        assert left == {}, left
     checkpoint = latest_checkpoint(run / "checkpoints")
     assert checkpoint is not None
     saved = read_checkpoint(checkpoint)

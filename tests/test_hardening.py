@@ -7,8 +7,6 @@ import hashlib
 import json
 import math
 import os
-import signal
-import subprocess
 import sys
 import textwrap
 import time
@@ -19,6 +17,7 @@ import pytest
 import torch
 from pe_ddpg import CheckpointError, PrioritizedReplayBuffer, preset, train
 from pe_ddpg.checkpoint import latest_checkpoint, read_checkpoint
+from processes import child_process
 
 
 def test_ten_million_updates_do_not_drift_and_never_sample_a_zero() -> None:
@@ -73,16 +72,17 @@ def _rows(run: Path) -> list[dict[str, str]]:
         return [{k: v for k, v in row.items() if k != "wall_seconds"} for row in csv.DictReader(handle)]
 
 
+@pytest.mark.slow
 def test_a_run_killed_while_writing_a_checkpoint_resumes_from_the_previous_one(tmp_path: Path) -> None:
     run, marker = tmp_path / "run", tmp_path / "writing"
-    child = subprocess.Popen([sys.executable, "-c", _CRASHING_RUN, str(run), str(marker), repr(FAST)])
-    deadline = time.monotonic() + 120
-    while not marker.exists():
-        assert child.poll() is None, "the run ended before reaching its second checkpoint"
-        assert time.monotonic() < deadline, "the run never reached its second checkpoint"
-        time.sleep(0.05)
-    os.kill(child.pid, signal.SIGKILL)
-    child.wait()
+    with child_process([sys.executable, "-c", _CRASHING_RUN, str(run), str(marker), repr(FAST)]) as child:
+        deadline = time.monotonic() + 120
+        while not marker.exists():
+            assert child.poll() is None, "the run ended before reaching its second checkpoint"
+            assert time.monotonic() < deadline, "the run never reached its second checkpoint"
+            time.sleep(0.05)
+        child.kill()
+        child.wait()
 
     # The half-written checkpoint is not one; the first is intact.
     newest = latest_checkpoint(run / "checkpoints")

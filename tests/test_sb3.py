@@ -295,7 +295,8 @@ def test_the_algorithms_refuse_at_construction(policy: str, env: Any, options: d
 
 # --- the algorithms -----------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("cls", PER_CLASSES)
+@pytest.mark.parametrize("cls", [PERDDPG, pytest.param(PERTD3, marks=pytest.mark.slow),
+                                 pytest.param(PERSAC, marks=pytest.mark.slow)])
 def test_the_same_seed_gives_identical_parameters(cls: type) -> None:
     runs = [make_model(cls, seed=seed).learn(200) for seed in (4, 4, *([5] if cls is PERTD3 else []))]
     assert_same_state(runs[0], runs[1])
@@ -335,7 +336,7 @@ def test_load_with_another_gamma_and_n_steps_builds_the_buffer_with_them(tmp_pat
     assert "gamma" not in loaded.replay_buffer_kwargs and "n_steps" not in loaded.replay_buffer_kwargs
 
 
-@pytest.mark.parametrize("cls", [PERTD3, PERSAC])
+@pytest.mark.parametrize("cls", [PERTD3, pytest.param(PERSAC, marks=pytest.mark.slow)])
 def test_save_and_load_of_model_and_buffer_continue_identically(cls: type, tmp_path: Path) -> None:
     model = make_model(cls, seed=1, learning_starts=50).learn(150)
     model.save(tmp_path / "model.zip")
@@ -421,7 +422,8 @@ def pendulum_dynamics(samples: ReplayBufferSamples) -> tuple[np.ndarray, np.ndar
     return np.stack([np.cos(new_theta), np.sin(new_theta), new_speed], 1), reward
 
 
-@pytest.mark.parametrize(("n_envs", "vec_env_cls"), [(1, DummyVecEnv), (4, DummyVecEnv), (2, SubprocVecEnv)])
+@pytest.mark.parametrize(("n_envs", "vec_env_cls"), [(1, DummyVecEnv), (4, DummyVecEnv),
+                                                        pytest.param(2, SubprocVecEnv, marks=pytest.mark.slow)])
 def test_vectorized_envs_store_true_transitions_and_train(n_envs: int, vec_env_cls: type) -> None:
     env = make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0, vec_env_cls=vec_env_cls)
     try:
@@ -447,6 +449,7 @@ def test_pendulum_time_limits_are_stored_as_not_terminal(handle_timeout_terminat
     assert th.nonzero(dones).flatten().tolist() == ends
 
 
+@pytest.mark.slow
 def test_beta_rises_linearly_from_beta_start_to_one_over_learn() -> None:
     model = make_model(PERTD3, beta_start=0.2, learning_starts=100)
     seen: list[tuple[int, float]] = []
@@ -562,6 +565,7 @@ def test_tensors_are_on_the_buffers_device(device: str) -> None:
 
 # --- the benchmark script -----------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_the_sb3_benchmark_runs_on_a_tiny_budget(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, str(ROOT / "bench" / "sb3_bench.py"), "--tiny", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=300, cwd=ROOT)

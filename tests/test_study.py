@@ -25,6 +25,7 @@ def rows(path: Path) -> list[dict[str, str]]:
         return [{k: v for k, v in row.items() if k != "wall_seconds"} for row in csv.DictReader(handle)]
 
 
+@pytest.mark.slow
 def test_finished_runs_are_skipped_and_interrupted_ones_continue(tmp_path: Path) -> None:
     finished = RunSpec("finished", preset("thesis", seed=1, **TINY))
     interrupted = RunSpec("interrupted", preset("thesis", seed=2, **TINY))
@@ -41,6 +42,7 @@ def test_finished_runs_are_skipped_and_interrupted_ones_continue(tmp_path: Path)
     assert rows(run_path(tmp_path, "interrupted")) == rows(tmp_path / "uninterrupted")
 
 
+@pytest.mark.slow
 def test_a_tiny_reproduce_writes_every_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "study"
     args = ["reproduce", "--out", str(out), "--seeds", "2", "--episodes", "3", "--workers", "2", "--quiet",
@@ -58,6 +60,7 @@ def test_a_tiny_reproduce_writes_every_file(tmp_path: Path, capsys: pytest.Captu
     assert "tables in" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_a_tiny_sweep_writes_its_figure(tmp_path: Path) -> None:
     out = tmp_path / "sweep"
     assert main(["sweep", "--out", str(out), "--param", "batch_size", "--values", "4,8", "--seeds", "1",
@@ -118,6 +121,7 @@ def test_finished_means_every_episode_recorded_with_the_same_settings(tmp_path: 
     assert not is_finished(tmp_path / "nothing", spec.config)
 
 
+@pytest.mark.slow
 def test_reproduce_reuse_links_only_runs_that_compute_the_same(tmp_path: Path,
                                                               capsys: pytest.CaptureFixture[str]) -> None:
     common = ["--seeds", "1", "--episodes", "3", "--workers", "1", *TINY_SETTINGS]
@@ -143,6 +147,7 @@ def test_reproduce_reuse_links_only_runs_that_compute_the_same(tmp_path: Path,
     assert "--reuse" in capsys.readouterr().err and not (tmp_path / "third").exists()
 
 
+@pytest.mark.slow
 def test_a_study_refuses_runs_of_other_settings_in_its_folder_and_changes_nothing(tmp_path: Path) -> None:
     import shutil
 
@@ -190,6 +195,7 @@ def test_a_study_interrupted_while_its_manager_starts_leaves_no_process(tmp_path
     assert multiprocessing.active_children() == []
 
 
+@pytest.mark.slow
 def test_a_killed_worker_is_reported_as_that_and_the_other_runs_go_on(tmp_path: Path) -> None:
     def on(env_id: str, seed: int) -> Config:
         return preset("default", **{**TINY, "env_id": f"toy_envs:PeDdpgTest/{env_id}", "seed": seed})
@@ -214,6 +220,7 @@ def test_a_study_refuses_two_runs_of_one_name(tmp_path: Path) -> None:
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_an_interrupted_study_starts_no_queued_run_and_leaves_no_worker(tmp_path: Path,
                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
     import multiprocessing
@@ -237,6 +244,7 @@ BEYOND = Path(__file__).resolve().parent.parent / "results" / "beyond"
 
 
 @pytest.mark.skipif(not (BEYOND / "runs").is_dir(), reason="needs the repository's results/beyond")
+@pytest.mark.slow
 def test_the_committed_study_runs_are_still_recognized_as_finished(tmp_path: Path) -> None:
     # A new setting, or a changed default, must leave every committed run of tools/beyond.sh's study finished:
     # otherwise resuming the study would refuse it, or (before resume_refusal) redo it over the committed files.

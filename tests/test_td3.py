@@ -204,9 +204,11 @@ FAST = {"episodes": 4, "max_episode_steps": 50, "hidden_sizes": (16, 16), "check
         "learning_starts": 10, "random_steps": 20}
 
 
-@pytest.mark.parametrize(("algo", "prioritization"), [("td3", "proportional"), ("pe-td3", "proportional"),
-                                                      ("pe-td3", "pal"), ("pe-ddpg", "pal"), ("pe-td3", "rank"),
-                                                      ("pe-ddpg", "rank"), ("pe-td3", "lap")])
+@pytest.mark.parametrize(("algo", "prioritization"), [
+    ("td3", "proportional"), ("pe-td3", "rank"),
+    *(pytest.param(*case, marks=pytest.mark.slow) for case in
+      [("pe-td3", "proportional"), ("pe-td3", "pal"), ("pe-ddpg", "pal"), ("pe-ddpg", "rank"), ("pe-td3", "lap")]),
+])
 def test_td3_and_pal_runs_are_reproducible_and_resume_exactly(tmp_path: Path, algo: str, prioritization: str) -> None:
     config = preset("default", algo=algo, prioritization=prioritization, **FAST)
     straight = train(config, out=tmp_path / "straight", progress=False)
