@@ -6,6 +6,7 @@
 #   bash bench/run.sh                 # everything (the full replay benchmark: a few minutes)
 #   bash bench/run.sh --quick         # everything, quick (the replay part: under a minute once set up)
 #   bash bench/run.sh replay [OPTS]   # one suite; OPTS as in: python bench/replay_bench.py --help
+#   bash bench/run.sh export [OPTS]   # one action's latency: the agent, TorchScript, ONNX Runtime (under a minute)
 #   bash bench/run.sh sb3 [OPTS]      # pe_ddpg.sb3 in Stable-Baselines3 (about 30 minutes; not part of "all")
 #   bash bench/run.sh distributed [OPTS]  # Ape-X on Ray (issue 10; about 20 minutes; not part of "all")
 #
@@ -17,7 +18,7 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 suite=all
 case "${1:-}" in
-  replay | training | sb3 | distributed | all) suite=$1; shift ;;
+  replay | training | export | sb3 | distributed | all) suite=$1; shift ;;
 esac
 
 VENV=${VENV:-.venv-bench}
@@ -43,6 +44,9 @@ if [[ $suite == replay || $suite == all ]]; then
 fi
 if [[ $suite == training || $suite == all ]]; then
   "$PY" bench/training_bench.py "$@"
+fi
+if [[ $suite == export || $suite == all ]]; then
+  "$PY" bench/export_bench.py "$@"
 fi
 if [[ $suite == sb3 ]]; then
   "$PY" bench/sb3_bench.py "$@"

@@ -1,4 +1,5 @@
-"""The ``pe-ddpg`` command: train, evaluate, reproduce the thesis, sweep a setting, compare variants."""
+"""The ``pe-ddpg`` command: train, evaluate, reproduce the thesis, sweep a setting, compare variants, export a
+policy, plot runs."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import threading
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from types import FrameType
-from typing import Any, get_args
+from typing import Any, cast, get_args
 
 from .buffers import BufferFileError
 from .checkpoint import CheckpointError
@@ -144,16 +145,47 @@ def _train(options: argparse.Namespace) -> int:
 
 
 def _evaluate(options: argparse.Namespace) -> int:
-    from .evaluate import evaluate, load_agent
+    from .evaluate import evaluate, load_agent, record_video
 
     if options.episodes < 1:
         raise ConfigError(f"--episodes must be positive, got {options.episodes}")
     if options.seed < 0:
         raise ConfigError(f"--seed must be >= 0, got {options.seed}")
+    video = _output_file(options.video, "--video") if options.video is not None else None
     agent, config = load_agent(options.checkpoint)
+    # The video first: a missing extra or a task that cannot render is then reported before the evaluation's time.
+    recording = record_video(agent, config, video, seed=options.seed) if video is not None else None
     result = evaluate(agent, config, episodes=options.episodes, seed=options.seed)
     print(f"{config.algo} on {config.env_id}: mean return {result.mean:.1f} +- {result.std:.1f} "
           f"(std) over {options.episodes} episodes")
+    if recording is not None:
+        print(f"video of the first episode (return {recording.episode_return:.1f}, {recording.frames} frames) "
+              f"in {video}")
+    return 0
+
+
+def _export(options: argparse.Namespace) -> int:
+    from .evaluate import load_agent
+    from .export import EXPORT_FORMATS, ExportFormat, export_policy, require_onnx_exporter
+
+    export_format = cast(ExportFormat, _choices([options.format], "--format", EXPORT_FORMATS)[0])
+    out = _output_file(options.out, "--out")
+    if export_format == "onnx":
+        require_onnx_exporter()
+    agent, config = load_agent(options.run)
+    export_policy(agent, config, out, format=export_format)
+    print(f"the policy of {config.algo} on {config.env_id} as {export_format} in {out} (raw observation in, "
+          "the task's action out; docs/deploy.md)")
+    return 0
+
+
+def _plot(options: argparse.Namespace) -> int:
+    from .plot import X_AXES, XAxis, plot_runs
+
+    axis = cast(XAxis, _choices([options.x], "--x", X_AXES)[0])
+    out = _output_file(options.out, "--out")
+    plot_runs(options.runs, out, x=axis, window=options.window)
+    print(f"figure in {out}")
     return 0
 
 
@@ -289,6 +321,25 @@ def _study_config(options: argparse.Namespace, owned: Mapping[str, str], **budge
     return preset(options.preset, **(budget or {"episodes": options.episodes}), **changes)
 
 
+def _output_file(text: str, option: str) -> Path:
+    """A file that ``option`` names to be written: its folder must exist and be writable, and it must not be a
+    folder itself. Checked before any work, so that a long export or plot is not lost to a typo."""
+    path = Path(text)
+    folder = path.parent
+    if path.is_dir():
+        raise ConfigError(f"{option} {path} is a folder; name the file to write")
+    for ancestor in (folder, *folder.parents):
+        if ancestor.exists():
+            if not ancestor.is_dir():
+                raise ConfigError(f"{option} {path} lies under {ancestor}, which is a file, not a folder")
+            break
+    if not folder.is_dir():
+        raise ConfigError(f"{option} {path}: no folder {folder}; make it first")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ConfigError(f"{option} {path}: the folder {folder} is not writable")
+    return path
+
+
 def _list(text: str, option: str) -> list[str]:
     items = [item.strip() for item in text.split(",") if item.strip()]
     if not items:
@@ -359,7 +410,32 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--checkpoint", required=True, help="a checkpoint folder, or a run folder")
     evaluate.add_argument("--episodes", type=int, default=10)
     evaluate.add_argument("--seed", type=int, default=0)
+    evaluate.add_argument("--video", metavar="FILE",
+                          help="also render the first episode to FILE, a .gif or .mp4 (needs pip install "
+                               "'pe-ddpg[video]')")
     evaluate.set_defaults(command=_evaluate)
+
+    export = commands.add_parser("export", help="the trained policy alone, to deploy (ONNX or TorchScript)",
+                                 description="Write the actor with the task's observation flattening and action "
+                                             "scaling built in: raw observations in, the task's actions out "
+                                             "(docs/deploy.md).")
+    export.add_argument("run", help="a run folder (its newest checkpoint), or a checkpoint folder")
+    export.add_argument("--format", default="onnx",
+                        help="onnx (for ONNX Runtime; needs pip install 'pe-ddpg[export]') or torchscript "
+                             "(for libtorch or torch.jit.load); default: onnx")
+    export.add_argument("--out", required=True, metavar="FILE", help="the file to write")
+    export.set_defaults(command=_export)
+
+    plot = commands.add_parser("plot", help="learning curves of runs and studies, as a PNG",
+                               description="Return per episode and its running mean, several runs overlaid; a "
+                                           "study's folder as one curve per variant, with a 95% bootstrap band "
+                                           "over seeds; evaluation returns where a run has evaluations.csv.")
+    plot.add_argument("runs", nargs="+", metavar="RUN", help="run folders, or study folders (runs/ inside)")
+    plot.add_argument("--out", required=True, metavar="FILE", help="the figure to write (.png; .pdf, .svg too)")
+    plot.add_argument("--x", default="episodes", help="episodes, steps (environment steps) or time (wall-clock "
+                                                     "seconds of training); default: episodes")
+    plot.add_argument("--window", type=int, default=10, help="episodes in the running mean (default: 10)")
+    plot.set_defaults(command=_plot)
 
     reproduce = commands.add_parser("reproduce", help="the thesis's comparison: Tables 5.3-5.6, Figures 5.2-5.3",
                                     description="Train every (algorithm, seed) pair, resumably, in parallel; "

@@ -2,22 +2,27 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import FlattenObservation, RescaleAction
 
 from .config import Config, ConfigError
 
-__all__ = ["episode_step_limit", "flat_sizes", "make_env"]
+__all__ = ["episode_step_limit", "flat_sizes", "make_env", "task_spaces"]
 
 
-def make_env(config: Config) -> gym.Env:
+def make_env(config: Config, *, render_mode: str | None = None) -> gym.Env:
     """The environment of ``config``: observations flattened, actions rescaled to [-1, 1].
 
+    render_mode: gymnasium's (``"rgb_array"`` for a video of the policy); None, as for training, renders nothing.
     Raises ConfigError, saying why, for an unknown id or spaces DDPG cannot use.
     """
+    # Passed only when asked for: a task whose constructor takes no render_mode is still made for training.
+    rendering: dict[str, Any] = {} if render_mode is None else {"render_mode": render_mode}
     try:
-        env = gym.make(config.env_id, max_episode_steps=config.max_episode_steps)
+        env = gym.make(config.env_id, max_episode_steps=config.max_episode_steps, **rendering)
     except gym.error.DependencyNotInstalled as error:
         if "mujoco" in str(getattr(gym.spec(config.env_id), "entry_point", "")):
             raise ConfigError(f"{config.env_id} needs MuJoCo: pip install 'pe-ddpg[mujoco]'") from None
@@ -40,6 +45,17 @@ def make_env(config: Config) -> gym.Env:
         env = FlattenObservation(env)
     unit = np.ones(action_space.shape, dtype=action_space.dtype)
     return RescaleAction(env, -unit, unit)
+
+
+def task_spaces(env: gym.Env) -> tuple[gym.spaces.Box, gym.spaces.Box]:
+    """The observation and action spaces of the task inside an environment from :func:`make_env`, before its
+    flattening and rescaling: what a policy deployed without pe_ddpg reads from the plant and writes to it."""
+    while isinstance(env, FlattenObservation | RescaleAction):
+        env = env.env
+    observation_space, action_space = env.observation_space, env.action_space
+    # make_env refuses any other spaces.
+    assert isinstance(observation_space, gym.spaces.Box) and isinstance(action_space, gym.spaces.Box)
+    return observation_space, action_space
 
 
 def episode_step_limit(env: gym.Env, config: Config) -> int:

@@ -2,19 +2,25 @@
 
 from __future__ import annotations
 
+import importlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import Any, BinaryIO
 
+import gymnasium as gym
 import numpy as np
 
-from .agent import Agent
+from ._files import atomic_write
+from .agent import Agent, torch_settings
 from .checkpoint import read_agent_state
-from .config import Config
+from .config import Config, ConfigError
 from .envs import make_env
-from .train import torch_settings
 
-__all__ = ["Evaluation", "evaluate", "load_agent"]
+__all__ = ["VIDEO_SUFFIXES", "Evaluation", "Recording", "evaluate", "load_agent", "record_video"]
+
+VIDEO_SUFFIXES = (".gif", ".mp4")
 
 
 @dataclass(frozen=True)
@@ -60,3 +66,84 @@ def evaluate(agent: Agent, config: Config, episodes: int = 10, seed: int = 0) ->
             returns.append(total)
     env.close()
     return Evaluation(returns)
+
+
+@dataclass(frozen=True)
+class Recording:
+    """What :func:`record_video` recorded."""
+
+    episode_return: float
+    frames: int
+    """One per step of the episode."""
+
+
+def record_video(agent: Agent, config: Config, path: str | os.PathLike[str], seed: int = 0) -> Recording:
+    """One episode of mu(s) rendered to a GIF or MP4 file (by its suffix), at the task's own frame rate.
+
+    The episode is seeded as the first of ``evaluate(agent, config, seed=seed)``, so it is that episode, with
+    its return. Each frame shows the state an action was chosen in, one per step. The file is written
+    atomically: an error midway leaves whatever ``path`` held before. ConfigError for another suffix or a
+    missing extra (``pe-ddpg[video]``), before anything is written.
+    """
+    target = Path(path)
+    suffix = target.suffix.lower()
+    if suffix not in VIDEO_SUFFIXES:
+        raise ConfigError(f"--video {target}: the file name must end in {' or '.join(VIDEO_SUFFIXES)}")
+    imageio = _import_for_video("imageio.v2", "imageio")
+    if suffix == ".mp4":
+        _import_for_video("imageio_ffmpeg", "imageio-ffmpeg")
+    # Frames are drawn off screen (render_mode rgb_array): pygame then needs no display, and SDL's dummy driver
+    # lets it start on a machine that has none.
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    env = make_env(config, render_mode="rgb_array")
+    try:
+        with torch_settings(config.torch_threads, None):
+            obs, _ = env.reset(seed=seed)
+            first_frame = _frame(env, config)
+            fps = float(env.metadata.get("render_fps") or 30)
+            # A GIF counts each frame's duration in milliseconds; an MP4's size is rounded up to even numbers
+            # (what its yuv420p pixels need), not imageio's default multiple of 16, which would rescale most frames.
+            options = {"duration": 1000.0 / fps, "loop": 0} if suffix == ".gif" else {"fps": fps,
+                                                                                       "macro_block_size": 2}
+            recordings: list[Recording] = []
+
+            def write(handle: BinaryIO) -> None:
+                with imageio.get_writer(handle, format=suffix, mode="I", **options) as writer:
+                    recordings.append(_play(agent, env, config, obs, first_frame, writer))
+
+            atomic_write(target, write)
+    finally:
+        env.close()
+    return recordings[0]
+
+
+def _play(agent: Agent, env: gym.Env, config: Config, obs: np.ndarray, frame: np.ndarray, writer: Any) -> Recording:
+    """The episode from ``obs`` on, each step's frame (``frame`` the first) handed to ``writer``."""
+    total, steps, done = 0.0, 0, False
+    while not done:
+        writer.append_data(frame)
+        obs, reward, terminated, truncated, _ = env.step(agent.act(obs))
+        total += float(reward)
+        steps += 1
+        done = terminated or truncated
+        if not done:
+            frame = _frame(env, config)
+    return Recording(total, steps)
+
+
+def _frame(env: gym.Env, config: Config) -> np.ndarray:
+    try:
+        frame = env.render()
+    except gym.error.DependencyNotInstalled as error:
+        raise ConfigError(f"--video: {config.env_id} cannot render here ({error}); "
+                          "pip install 'pe-ddpg[video]'") from None
+    if not isinstance(frame, np.ndarray):
+        raise ConfigError(f"--video: {config.env_id} renders no rgb_array frames")
+    return frame
+
+
+def _import_for_video(module: str, package: str) -> ModuleType:
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise ConfigError(f"--video needs {package}, an optional dependency: pip install 'pe-ddpg[video]'") from None

@@ -1,0 +1,336 @@
+"""A plant that does not wait: any gymnasium task advancing with wall time at a fixed period.
+
+On hardware the world moves on while the agent computes. :class:`RealTime`
+models that on a simulated task, as the real-time MDP of Ramstedt & Pal (2019)
+and the fixed action cycle of SenseAct (Mahmood et al., 2018) describe it:
+
+- the plant steps at every period boundary; the action in force is held from
+  one boundary to the next;
+- an agent that calls ``step`` within the period has its action applied at the
+  next boundary (the wrapper sleeps until then) and sees the task unchanged;
+- an agent that calls late has missed boundaries: at each the plant stepped with
+  the held action, and those rewards are part of what ``step`` returns, so the
+  episode return is what the plant collected.
+
+Time comes from a :class:`Clock`: :class:`WallClock` for a real run,
+:class:`ManualClock` for tests, where compute time is simulated by advancing it.
+:func:`task_at_rate` runs a task that integrates with a ``dt`` (Pendulum-v1) at
+another rate; :func:`realtime_task` does that and wraps it. docs/realtime.md
+has the model and its reasons.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import numbers
+import time
+from array import array
+from dataclasses import dataclass
+from typing import Any, Protocol, SupportsFloat, TypeVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers import TransformReward
+
+from .config import ConfigError
+
+__all__ = ["PROBE_STEPS", "Clock", "ManualClock", "RealTime", "Timing", "TimingSummary", "WallClock",
+           "realtime_task", "task_at_rate"]
+
+ObsType = TypeVar("ObsType")
+ActType = TypeVar("ActType")
+
+PROBE_STEPS = 10
+"""The task's own step time is the median of its first this many steps: enough that one slow first call (a cache
+warming up) does not decide, few enough that a task too slow for its period is refused in its first episode."""
+
+# An agent calling exactly at a boundary is on time; this many periods of slack keeps a rounding error in
+# ``origin + k * period`` (about 1e-16 relative) from turning that call into a missed period.
+_BOUNDARY_SLACK = 1e-9
+
+
+class Clock(Protocol):
+    """Where the plant's time comes from: seconds on a monotonic scale, and a way to wait for a moment on it."""
+
+    def now(self) -> float:
+        """The current time in seconds."""
+        ...
+
+    def sleep_until(self, deadline: float) -> None:
+        """Return at ``deadline`` or just after it, never before; at once if it has passed."""
+        ...
+
+
+class WallClock:
+    """``time.perf_counter`` and a sleep precise to microseconds.
+
+    ``time.sleep`` alone wakes late: Linux adds its timer slack (50 us for a normal thread) and the scheduler's
+    wake-up latency, which on a busy 2-core machine measured 87 us at the median, 0.6 ms at p99 and 2.5 ms at worst
+    for a 2 ms sleep. So the clock sleeps coarsely until ``spin`` seconds before the deadline (1 ms by default,
+    above that p99) and busy-waits the rest on perf_counter. The spin is a pure loop, not ``time.sleep(0)``: a zero
+    sleep yields the CPU and there took 66 us at the median and up to 6 ms. The cost is up to ``spin`` of one core
+    per period, and the spinning thread holds the GIL for at most that long.
+    """
+
+    def __init__(self, spin: float = 0.001) -> None:
+        self.spin = _positive_finite(spin, "spin")
+
+    def now(self) -> float:
+        return time.perf_counter()
+
+    def sleep_until(self, deadline: float) -> None:
+        coarse = deadline - self.spin - time.perf_counter()
+        if coarse > 0:
+            time.sleep(coarse)
+        while time.perf_counter() < deadline:
+            pass
+
+
+class ManualClock:
+    """A clock that moves only when told: deterministic tests, with an agent's compute time as ``advance``.
+
+    ``sleep_until`` jumps to the deadline, as a perfect sleep would.
+    """
+
+    def __init__(self, start: float = 0.0) -> None:
+        self._now = start
+
+    def now(self) -> float:
+        return self._now
+
+    def sleep_until(self, deadline: float) -> None:
+        self._now = max(self._now, deadline)
+
+    def advance(self, seconds: float) -> None:
+        """Let ``seconds`` pass (an agent computing, or a task's own step taking time)."""
+        if not seconds >= 0:
+            raise ValueError(f"a clock cannot go back: advance by {seconds!r} seconds")
+        self._now += seconds
+
+
+@dataclass(frozen=True)
+class TimingSummary:
+    """The action cycle over a span of steps, as SenseAct reports it beside the returns.
+
+    The errors are |achieved period - period| in seconds over the steps that had a previous action in their
+    episode (NaN when none did); a late step's achieved period includes the periods it missed.
+    """
+
+    period: float
+    steps: int
+    median_error: float
+    p99_error: float
+    max_error: float
+    late_steps: int
+    late_periods: int
+
+    @property
+    def late_per_1000(self) -> float:
+        """Late steps per 1,000 steps (NaN over no steps)."""
+        return 1000.0 * self.late_steps / self.steps if self.steps else math.nan
+
+
+class Timing:
+    """Per step, the achieved action cycle and the periods missed; totals for the whole life of the wrapper.
+
+    A training loop reads :meth:`summary` per episode (``since`` the step count at its start) and for the run.
+    Another thread may call it while the control loop steps: it works on copies of the two arrays, cut to the
+    same steps, each taken in one operation under the GIL.
+    """
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        # arrays, not lists: 16 bytes a step, so a run of millions of steps keeps every one.
+        self._achieved = array("d")
+        self._late = array("q")
+        self.late_steps = 0
+        self.late_periods = 0
+
+    @property
+    def steps(self) -> int:
+        """Steps recorded: every call of ``step``."""
+        return len(self._late)
+
+    @property
+    def achieved_periods(self) -> np.ndarray:
+        """Seconds from the previous step's action to each step's; NaN for an episode's first step and for a step
+        whose episode ended in its missed periods (its action was never applied)."""
+        return np.frombuffer(self._achieved[:], dtype=np.float64)
+
+    @property
+    def late_periods_per_step(self) -> np.ndarray:
+        """How many periods the plant ran on the held action before each step."""
+        return np.frombuffer(self._late[:], dtype=np.int64)
+
+    def record(self, achieved_period: float, late_periods: int) -> None:
+        """One step: its achieved period (NaN where it has none) and the periods it missed."""
+        self._achieved.append(achieved_period)
+        self._late.append(late_periods)
+        if late_periods:
+            self.late_steps += 1
+            self.late_periods += late_periods
+
+    def summary(self, since: int = 0) -> TimingSummary:
+        """The steps from step number ``since`` on (0: all of them)."""
+        late = np.frombuffer(self._late[since:], dtype=np.int64)
+        achieved = np.frombuffer(self._achieved[since:since + len(late)], dtype=np.float64)
+        errors = np.abs(achieved[~np.isnan(achieved)] - self.period)
+        if errors.size:
+            median, p99, worst = (float(value) for value in np.percentile(errors, [50, 99, 100]))
+        else:
+            median = p99 = worst = math.nan
+        return TimingSummary(self.period, int(late.size), median, p99, worst,
+                             int(np.count_nonzero(late)), int(late.sum()))
+
+
+class RealTime(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
+    """The task ``env`` as a plant stepping every ``period`` seconds of ``clock`` time.
+
+    ``period`` defaults to the task's own ``env.unwrapped.dt`` (0.05 s for Pendulum-v1). An episode's first action
+    is applied at once: a reset leaves the plant at rest in its initial state with no action in force, so there is
+    nothing to hold and the episode's grid of boundaries starts there. Each later action is applied at the next
+    boundary of that grid. An agent late by more than a period has the plant step with the held action at each
+    boundary it missed; ``step`` then returns the newest state, the sum of every reward since the previous call,
+    and ``info["late_periods"]`` (0 when on time). If the task ends during the missed periods, ``step`` returns
+    that ending at once and the new action is never applied.
+
+    The sum, rather than the new action's reward alone with the rest aside, is what the agent experienced between
+    two of its decisions, and it keeps the episode return honest by default: with costs as rewards (Pendulum) a
+    loop that dropped the missed periods' rewards would score a slow agent better than a fast one.
+
+    The task's own step is timed over its first :data:`PROBE_STEPS` steps; if its median is not below the period,
+    ``step`` raises ConfigError: such a plant cannot keep its rate, every cycle would be late by construction, and a
+    run on it would measure the simulator rather than the agent. ``task_step_time`` keeps the measurement.
+    """
+
+    def __init__(self, env: gym.Env[ObsType, ActType], period: float | None = None, *,
+                 clock: Clock | None = None) -> None:
+        super().__init__(env)
+        self.period = _positive_finite(_own_dt(env, "give the real-time period") if period is None else period,
+                                        "period")
+        self.clock: Clock = WallClock() if clock is None else clock
+        self.timing = Timing(self.period)
+        self.task_step_time: float | None = None
+        """The median of the task's first PROBE_STEPS step times in seconds; None until that many have run."""
+        self._probe: list[float] = []
+        self._held: ActType | None = None  # the action in force; None from a reset to the episode's first step
+        self._origin = 0.0  # when the episode's first action was applied
+        self._cycle = 0  # the boundary of the action in force, counted from the origin
+        self._applied_at = 0.0
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[ObsType, dict[str, Any]]:
+        self._held = None
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action: ActType) -> tuple[ObsType, SupportsFloat, bool, bool, dict[str, Any]]:
+        late_periods = 0
+        late_reward = 0.0
+        if self._held is None:
+            applied_at = self.clock.now()
+            self._origin, self._cycle, achieved_period = applied_at, 0, math.nan
+        else:
+            elapsed = self.clock.now() - self._boundary(self._cycle)
+            late_periods = max(0, math.ceil(elapsed / self.period - _BOUNDARY_SLACK) - 1)
+            # The missed steps are computed now but happened at their boundaries: the time the simulation takes to
+            # catch up is not the agent's, so it does not add missed periods (and the catch-up always ends).
+            for missed in range(1, late_periods + 1):
+                self._cycle += 1
+                observation, reward, terminated, truncated, info = self._task_step(self._held)
+                late_reward += float(reward)
+                if terminated or truncated:
+                    self.timing.record(math.nan, missed)
+                    return observation, late_reward, terminated, truncated, {**info, "late_periods": missed}
+            self._cycle += 1
+            self.clock.sleep_until(self._boundary(self._cycle))
+            applied_at = self.clock.now()
+            achieved_period = applied_at - self._applied_at
+        self.timing.record(achieved_period, late_periods)
+        self._applied_at = applied_at
+        self._held = copy.deepcopy(action)  # the agent may reuse its action's array while this one is in force
+        observation, reward, terminated, truncated, info = self._task_step(action)
+        if late_periods:
+            reward = late_reward + float(reward)
+        return observation, reward, terminated, truncated, {**info, "late_periods": late_periods}
+
+    def _boundary(self, cycle: int) -> float:
+        # From the origin each time, not by adding periods up: the grid does not drift over a long episode.
+        return self._origin + cycle * self.period
+
+    def _task_step(self, action: ActType) -> tuple[ObsType, SupportsFloat, bool, bool, dict[str, Any]]:
+        if self.task_step_time is not None:
+            return self.env.step(action)
+        started = self.clock.now()
+        result = self.env.step(action)
+        self._probe.append(self.clock.now() - started)
+        if len(self._probe) == PROBE_STEPS:
+            self.task_step_time = float(np.median(self._probe))
+            if self.task_step_time >= self.period:
+                raise ConfigError(
+                    f"{_task_name(self.env)} takes {self.task_step_time * 1e3:.3g} ms per step (median of its first "
+                    f"{PROBE_STEPS}), not less than the real-time period of {self.period * 1e3:.3g} ms: "
+                    "the plant cannot keep its rate")
+        return result
+
+
+def task_at_rate(env_id: str, hz: float, *, scale_reward: bool = True, **make_kwargs: Any) -> gym.Env[Any, Any]:
+    """The task ``env_id`` integrating with dt = 1/hz, its episodes lasting the same plant time.
+
+    For a task whose unwrapped env steps its dynamics by a plain ``dt`` attribute (Pendulum-v1, Acrobot-v1): dt is
+    set on it and the time limit scaled by the rates (Pendulum: 200 steps at 20 Hz, 1000 at 100 Hz, 10 s each),
+    rounded to whole steps. With ``scale_reward`` each reward is multiplied by dt / (the task's own dt): Pendulum's
+    reward is a cost per step, not per second, so at 100 Hz an unscaled return would be five times larger for the
+    same behaviour; scaled, a return is the same integral of cost over plant time at any rate and compares with the
+    task's published returns. At the task's own rate it is the task unchanged. ``make_kwargs`` go to gym.make.
+    """
+    rate = _positive_finite(hz, "hz")
+    try:
+        native = gym.make(env_id, **make_kwargs)
+    except gym.error.Error as error:
+        raise ConfigError(f"cannot make environment {env_id!r}: {error}") from None
+    try:
+        own_dt = _own_dt(native, "task_at_rate can only change the rate of a task that integrates with one")
+    except ConfigError:
+        native.close()
+        raise
+    dt = 1.0 / rate
+    if dt == own_dt:
+        return native
+    limit = native.spec.max_episode_steps if native.spec else None
+    native.close()
+    steps = None if limit is None else max(1, round(limit * own_dt * rate))
+    env = gym.make(env_id, max_episode_steps=steps, **make_kwargs)
+    try:
+        env.unwrapped.dt = dt  # type: ignore[attr-defined]
+    except AttributeError:
+        env.close()
+        raise ConfigError(f"{env_id}'s dt is computed, not set (MuJoCo tasks derive it from the model's timestep "
+                          "and frame skip): task_at_rate cannot change its rate") from None
+    if scale_reward:
+        scale = dt / own_dt
+        return TransformReward(env, lambda reward: float(reward) * scale)
+    return env
+
+
+def realtime_task(env_id: str, hz: float, *, clock: Clock | None = None, scale_reward: bool = True,
+                  **make_kwargs: Any) -> RealTime[Any, Any]:
+    """:func:`task_at_rate` as a real-time plant stepping at ``hz``."""
+    return RealTime(task_at_rate(env_id, hz, scale_reward=scale_reward, **make_kwargs), clock=clock)
+
+
+def _positive_finite(value: float, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (0 < value < math.inf):
+        raise ConfigError(f"{name} must be a finite number above 0, got {value!r}")
+    return float(value)
+
+
+def _own_dt(env: gym.Env[Any, Any], remedy: str) -> float:
+    dt = getattr(env.unwrapped, "dt", None)
+    if dt is None:
+        raise ConfigError(f"{_task_name(env)} has no dt (the step its dynamics integrate over): {remedy}")
+    return _positive_finite(dt, f"{_task_name(env)}'s dt")
+
+
+def _task_name(env: gym.Env[Any, Any]) -> str:
+    return env.spec.id if env.spec else type(env.unwrapped).__name__
