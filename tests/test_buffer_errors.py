@@ -91,7 +91,10 @@ def test_add_terminated_not_zero_or_one(buf, bad):
 
 
 @pytest.mark.parametrize("field", FIELDS)
-@pytest.mark.parametrize("bad", ["1.0", b"x", None, object(), 1 + 2j, {"a": 1}], ids=repr)
+# Each id names the value's type, not its repr, which for object() holds an address: pytest-xdist's workers must
+# collect the same ids.
+@pytest.mark.parametrize("bad", ["1.0", b"x", None, object(), 1 + 2j, {"a": 1}],
+                         ids=["str", "bytes", "None", "object", "complex", "dict"])
 def test_add_wrong_type(buf, field, bad):
     if field in ("obs", "next_obs"):
         bad = [bad, bad]

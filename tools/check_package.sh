@@ -9,7 +9,8 @@
 #
 #   tools/check_package.sh [FOLDER]     everything under FOLDER (default build/package-check), remade each time
 #
-# Extra arguments after FOLDER go to the fast tier's pytest. PYTHON picks the interpreter (default python3).
+# Extra arguments after FOLDER go to the fast tier's pytest. PYTHON picks the interpreter (default python3);
+# PE_DDPG_WERROR=ON builds the wheel with warnings as errors (CI does; a newer compiler elsewhere may warn anew).
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -54,7 +55,8 @@ say "sdist $(basename "$sdist") checked"
 
 # 2. A wheel from the sdist alone.
 tar -xzf "$sdist" -C "$WORK/unpacked"
-"$WORK/tools/bin/python" -m build --wheel --outdir "$WORK/wheel" "$WORK"/unpacked/* > "$WORK/wheel.log"
+"$WORK/tools/bin/python" -m build --wheel --outdir "$WORK/wheel" -C cmake.define.PE_DDPG_WERROR="${PE_DDPG_WERROR:-OFF}" \
+  "$WORK"/unpacked/* > "$WORK/wheel.log"
 say "wheel built from the sdist"
 
 # 3. Repaired to a manylinux tag, with nothing outside the policy.
@@ -82,7 +84,8 @@ say "repaired to $(basename "$wheel"): the licence and typing files in it, no li
 
 # 4. Installed with no compiler, the fast tier from outside the tree.
 "$PYTHON" -m venv "$WORK/venv"
-CC=false CXX=false "$WORK/venv/bin/pip" install -q --only-binary pe-ddpg -c "$ROOT/requirements/cpu.txt" \
+# (--no-compile: byte-compiling torch's files would take longer than installing them; imports compile what runs.)
+CC=false CXX=false "$WORK/venv/bin/pip" install -q --no-compile --only-binary pe-ddpg -c "$ROOT/requirements/cpu.txt" \
   "pe-ddpg[test] @ file://$wheel"
 cd "$WORK/outside"
 installed=$("$WORK/venv/bin/python" -c "import pe_ddpg; print(pe_ddpg.__file__)")

@@ -50,14 +50,17 @@ seconds() { echo $(( $(date +%s) - $1 )); }
 
 # ---------------------------------------------------------------- venv
 # What the venv needs, read from pyproject.toml: the runtime dependencies
-# (importing pe_ddpg imports the agent, so torch too), the test extra, and the
-# build requirements (the package is built without isolation); constrained by
+# (importing pe_ddpg imports the agent, so torch too), what the buffer tests
+# take of the test extra (pytest, hypothesis, scipy), and the build
+# requirements (the package is built without isolation); constrained by
 # requirements/cpu.txt as in CI (torch's CPU build).
 started=$(date +%s)
 "$PYTHON" - "$ROOT/pyproject.toml" > "$SCRATCH/requirements.txt" <<'PY'
 import sys, tomllib
 pyproject = tomllib.load(open(sys.argv[1], "rb"))
-wanted = pyproject["project"]["dependencies"] + pyproject["project"]["optional-dependencies"]["test"]
+buffer_tests = [requirement for requirement in pyproject["project"]["optional-dependencies"]["test"]
+                if requirement.startswith(("pytest", "hypothesis", "scipy")) and "xdist" not in requirement]
+wanted = pyproject["project"]["dependencies"] + buffer_tests
 print("\n".join(wanted + pyproject["build-system"]["requires"]))
 PY
 if [[ -f $ROOT/requirements/cpu.txt ]]; then
@@ -73,7 +76,8 @@ if [[ ! -x $VENV/bin/python ]] || ! cmp -s "$SCRATCH/stamp.txt" "$VENV/pe_ddpg-r
   step "creating $VENV"
   rm -rf "$VENV"
   "$PYTHON" -m venv "$VENV"
-  "$VENV/bin/python" -m pip install --quiet -r "$SCRATCH/requirements.txt" -c "$SCRATCH/constraints.txt"
+  # --no-compile: byte-compiling torch's files would take longer than installing them; imports compile what runs.
+  "$VENV/bin/python" -m pip install --quiet --no-compile -r "$SCRATCH/requirements.txt" -c "$SCRATCH/constraints.txt"
   cp "$SCRATCH/stamp.txt" "$VENV/pe_ddpg-requirements.txt"
   echo "venv ready in $(seconds "$started") s"
 fi
