@@ -20,7 +20,8 @@ PYTHON=${PYTHON:-python3}
 mkdir -p "$WORK"
 WORK=$(cd "$WORK" && pwd)
 case $WORK/ in "$ROOT"/build/*) ;; "$ROOT"/*) echo "check_package: $WORK is inside the source tree but not under build/" >&2; exit 2 ;; esac
-rm -rf "$WORK" && mkdir -p "$WORK"/{dist,unpacked,wheel,wheelhouse,outside}
+rm -rf "$WORK"
+mkdir -p "$WORK"/{dist,unpacked,wheel,wheelhouse,outside}
 started=$SECONDS
 say() { echo "check_package: $* ($((SECONDS - started)) s)"; }
 
