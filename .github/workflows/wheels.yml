@@ -31,6 +31,9 @@ jobs:
           test "v$version" = "$GITHUB_REF_NAME" || { echo "tag $GITHUB_REF_NAME, pyproject.toml says $version"; exit 1; }
       - name: Build the sdist, a wheel from it, repair, install with no compiler, run the fast tier
         run: tools/check_package.sh build/package-check
+        env:
+          # torch's CPU build (requirements/cpu.txt pins the version; PyPI's Linux torch carries CUDA).
+          PIP_EXTRA_INDEX_URL: https://download.pytorch.org/whl/cpu
       - uses: actions/upload-artifact@v4
         with:
           name: sdist
