@@ -479,6 +479,8 @@ def test_astronomical_capacity_is_a_memory_error_not_a_hang():
         "            raise AssertionError(f'{kind.__name__}({capacity}) did not raise MemoryError')\n"
         "print('ok')\n"
     )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    # The timeout only bounds a hang: importing pe_ddpg (torch with it) under tools/sanitize.sh's AddressSanitizer
+    # alone takes half a minute on a loaded 2-core machine.
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "ok"

@@ -51,7 +51,8 @@ seconds() { echo $(( $(date +%s) - $1 )); }
 # ---------------------------------------------------------------- venv
 # What the venv needs, read from pyproject.toml: the runtime dependencies
 # (importing pe_ddpg imports the agent, so torch too), what the buffer tests
-# take of the test extra (pytest, hypothesis, scipy), and the build
+# take of the test extra (pytest and pytest-xdist, which pyproject's addopts
+# name, hypothesis, scipy), and the build
 # requirements (the package is built without isolation); constrained by
 # requirements/cpu.txt as in CI (torch's CPU build).
 started=$(date +%s)
@@ -59,7 +60,7 @@ started=$(date +%s)
 import sys, tomllib
 pyproject = tomllib.load(open(sys.argv[1], "rb"))
 buffer_tests = [requirement for requirement in pyproject["project"]["optional-dependencies"]["test"]
-                if requirement.startswith(("pytest", "hypothesis", "scipy")) and "xdist" not in requirement]
+                if requirement.startswith(("pytest", "hypothesis", "scipy"))]
 wanted = pyproject["project"]["dependencies"] + buffer_tests
 print("\n".join(wanted + pyproject["build-system"]["requires"]))
 PY
@@ -166,8 +167,9 @@ started=$(date +%s)
 status=0
 # From the repository root, for pyproject's pytest settings; python/ is not on
 # sys.path there, so `import pe_ddpg` finds the sanitized install.
-# Both tiers: the long random programs of the slow tier are what finds memory errors.
-(cd "$ROOT" && run_sanitized "$VENV/bin/python" -m pytest -p no:cacheprovider --capture=sys -q -m "slow or not slow" "${tests[@]}" \
+# Both tiers: the long random programs of the slow tier are what finds memory errors. In one process (-n 0), so
+# that every report lands in this output.
+(cd "$ROOT" && run_sanitized "$VENV/bin/python" -m pytest -p no:cacheprovider --capture=sys -q -n 0 -m "slow or not slow" "${tests[@]}" \
   ${pytest_args[@]+"${pytest_args[@]}"}) || status=$?
 echo "pytest: exit $status in $(seconds "$started") s"
 report_and_exit "$status"
