@@ -249,6 +249,8 @@ def test_a_stop_writes_a_checkpoint_and_leaves_no_ray_process_running(
     assert saved.episodes_done == _episodes(run) >= 5
     # Chunks still on their way when Ctrl-C came are stored too, beyond what the driver had counted.
     assert len(saved.buffers) == 2 and sum(len(b) for b in saved.buffers) >= saved.counters["inserts"] > 0
+    if code != 130:
+        return  # the same checkpoint either way: resuming from it is shown once, after Ctrl-C (a Ray start saved)
     done = subprocess.run([sys.executable, "-m", "pe_ddpg", "train", "--episodes", str(saved.episodes_done + 2),
                            "--out", str(run), "--resume", *DISTRIBUTED], capture_output=True, text=True, check=False,
                           timeout=180)
