@@ -11,6 +11,7 @@
 #include <utility>
 #include <vector>
 
+#include "precise_wait.hpp"
 #include "replay_buffer.hpp"
 
 namespace py = pybind11;
@@ -535,6 +536,25 @@ PYBIND11_MODULE(_core, m) {
       PyErr_SetString(PyExc_MemoryError, out_of_memory.what());
     }
   });
+
+  // For pe_ddpg.realtime's WallClock. A week is far beyond any control period, and keeps the duration's
+  // conversion to the clock's ticks in range.
+  m.def(
+      "precise_wait",
+      [](double seconds, double spin) {
+        constexpr double longest = 7 * 24 * 3600.0;
+        if (std::isnan(seconds) || seconds > longest)
+          throw py::value_error("seconds must be a number up to a week, got " +
+                                py::repr(py::float_(seconds)).cast<std::string>());
+        if (!(spin >= 0.0 && spin <= longest))
+          throw py::value_error("spin must be a number of seconds in [0, a week], got " +
+                                py::repr(py::float_(spin)).cast<std::string>());
+        py::gil_scoped_release release;
+        pe_ddpg::precise_wait(seconds, spin);
+      },
+      py::arg("seconds"), py::arg("spin"),
+      "Return after `seconds` (at once if not above 0): sleep until `spin` seconds before, then busy-wait; "
+      "without the GIL.");
 
   py::class_<Batch>(m, "Batch")
       .def_readonly("obs", &Batch::obs)

@@ -22,6 +22,12 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
 if signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
+# One thread per test process for torch's kernels (before any test imports torch; its children inherit it): the
+# workers (one per core) already fill the machine, and torch's default of a thread per core in each of them
+# oversubscribes it (the fast tier took 12% longer so). Runs set their own threads (Config.torch_threads, 1), so
+# this changes what the tests of Stable-Baselines3 and the benchmarks see, not what any assertion is about.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 # Long state-machine programs are big inputs by nature; that is not a problem here.
 SUPPRESSED = [HealthCheck.too_slow, HealthCheck.large_base_example, HealthCheck.data_too_large]
 

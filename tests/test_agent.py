@@ -188,3 +188,21 @@ def test_batch_weight_normalization_divides_by_the_minibatch_maximum() -> None:
     assert rescaled.item() == pytest.approx(loss.item() / 0.04, rel=1e-5)
     with pytest.raises(ValueError, match="weight_normalization"):
         make_agent(weight_normalization="global")
+
+
+@pytest.mark.parametrize("hidden", [(400, 300), (8, 16)])
+def test_the_actors_numpy_forward_is_its_forward(hidden: tuple[int, int]) -> None:
+    from pe_ddpg.networks import Actor
+
+    torch.manual_seed(1)
+    actor = Actor(5, 2, hidden, "fan_in")  # fan-in final layer: actions away from 0, so tanh's slope matters
+    weights = actor.numpy_weights()
+    observations = np.random.default_rng(0).normal(0.0, 3.0, (200, 5)).astype(np.float32)
+    with torch.inference_mode():
+        expected = actor(torch.from_numpy(observations)).numpy()
+    actions = np.array([Actor.numpy_forward(weights, obs) for obs in observations])
+    assert actions.dtype == np.float32 and actions.shape == (200, 2)
+    np.testing.assert_allclose(actions, expected, rtol=1e-5, atol=1e-6)
+    with torch.no_grad():  # copies: changing the module leaves them as they were
+        next(actor.parameters()).add_(1.0)
+    np.testing.assert_array_equal(Actor.numpy_forward(weights, observations[0]), actions[0])

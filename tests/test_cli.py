@@ -75,6 +75,19 @@ def one_line_error(code: int, err: str, expected_code: int, message: str) -> Non
     (["--ratio-tolerance", "1000", "--shards", "1"], "--shards, --ratio-tolerance: only for a distributed run"),
     (["--shards", "0"], "--shards: only for a distributed run"),
     (["--actors", "2", "--set", "actors=none", "--shards", "2"], "--shards: only for a distributed run"),
+    (["--realtime", "0"], "realtime must be a finite number of seconds above 0, got 0.0"),
+    (["--realtime", "-0.01"], "realtime must be a finite number of seconds above 0, got -0.01"),
+    (["--realtime", "nan"], "realtime must be a finite number of seconds above 0, got nan"),
+    (["--realtime", "inf"], "realtime must be a finite number of seconds above 0, got inf"),
+    (["--realtime", "0.01", "--actors", "2"], "realtime does not apply with actors"),
+    (["--sequential"], "--sequential: only for a real-time run (--realtime PERIOD)"),
+    (["--set", "realtime_learner=sequential"], "realtime_learner: only for a real-time run"),
+    (["--set", "realtime=0.01", "--set", "realtime_learner=later"], "realtime_learner must be one of async, "),
+    # Found in the first steps (the task's own step measured): the run that started is removed.
+    (["--realtime", "1e-7", "--set", "buffer_size=1000", "--set", "batch_size=8", "--set", "hidden_sizes=8,8"],
+     "per step (median of its first 10), not less than the real-time period of 0.0001 ms"),
+    (["--set", "eval_every=0"], "eval_every must be positive"),
+    (["--set", "eval_every=100", "--set", "eval_episodes=0"], "eval_episodes must be positive"),
 ])
 def test_bad_arguments_exit_with_one_line(args: list[str], message: str, tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
@@ -421,7 +434,8 @@ def test_a_study_on_a_step_budget_counts_steps(tmp_path: Path, capsys: pytest.Ca
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="Windows has no SIGINT to send to another process")
-def test_ctrl_c_exits_130_in_one_line_and_the_run_resumes(tmp_path: Path) -> None:
+def test_ctrl_c_exits_130_in_one_line_and_the_run_resumes(tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
     run = tmp_path / "run"
     command = [sys.executable, "-m", "pe_ddpg", "train", "--episodes", "1000", "--out", str(run), *TINY]
     with child_process(command, stderr=subprocess.PIPE) as child:
@@ -430,9 +444,9 @@ def test_ctrl_c_exits_130_in_one_line_and_the_run_resumes(tmp_path: Path) -> Non
         _, err = child.communicate(timeout=60)
     assert child.returncode == 130
     assert err == "pe-ddpg: interrupted (a run continues from its last checkpoint with --resume)\n"
-    done = subprocess.run([sys.executable, "-m", "pe_ddpg", "train", "--episodes", "3", "--out", str(run),
-                           "--resume", *TINY], capture_output=True, text=True, check=False, timeout=120)
-    assert done.returncode == 0 and "3 episodes" in done.stdout, done.stderr
+    # The resume in this process: what it reads was written by the one that was stopped.
+    code, out, err = run_cli(["train", "--episodes", "3", "--out", str(run), "--resume", *TINY], capsys)
+    assert code == 0 and "3 episodes" in out, err
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="a POSIX shell's trap sets the ignored SIGINT")

@@ -170,10 +170,19 @@ def test_split_positions_lays_the_shards_end_to_end() -> None:
 def test_a_prefetching_learner_keeps_up_with_actors_held_closer_than_its_prefetch(tmp_path: Path) -> None:
     # 8 batches of 32 at 0.25 samples per insert need a lead of 896 transitions, the tolerance allows 100: the
     # learner draws what fits (this run spun without an update or an episode when it waited for all 8).
-    config = preset("default", **{**FAST, "episodes": 10, "samples_per_insert": 0.25, "learner_prefetch": 8})
+    # It evaluates too, on the driver: after the episodes that pass each 200 steps, and at the end (500 steps).
+    config = preset("default", **{**FAST, "episodes": 10, "samples_per_insert": 0.25, "learner_prefetch": 8,
+                                  "eval_every": 200, "eval_episodes": 2})
     result = train(config, out=tmp_path / "run", progress=False)
     assert len(result.episodes) == 10 and result.metrics["updates"] > 0
-    assert result.metrics["samples_per_insert"] <= 0.25
+    # A batch may start while the samples are at or below the ratio's limit, so it may end one batch above it.
+    beyond = result.metrics["inserts"] - FAST["learning_starts"]
+    assert result.metrics["samples_per_insert"] <= 0.25 + FAST["batch_size"] / beyond
+    with (tmp_path / "run" / "evaluations.csv").open() as handle:
+        evaluations = list(csv.DictReader(handle))
+    steps = [int(row["total_steps"]) for row in evaluations]
+    assert len(steps) == 3 and steps == sorted(steps) and steps[-1] == result.episodes[-1]["total_steps"]
+    assert [step // 200 for step in steps[:2]] == [1, 2] and int(evaluations[-1]["episode"]) == 10
 
 
 @pytest.mark.slow

@@ -13,13 +13,14 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import imageio.v2 as imageio
+import matplotlib.colors
 import matplotlib.image
 import numpy as np
 import pytest
 from pe_ddpg import ConfigError, evaluate, load_agent, make_env, preset, train
 from pe_ddpg.evaluate import record_video
 from pe_ddpg.plot import DPI, EVALUATION_COLUMNS, FIGURE_INCHES, learning_curves, read_run, read_study
-from pe_ddpg.run_folder import EPISODE_COLUMNS
+from pe_ddpg.run_folder import EPISODE_COLUMNS, REALTIME_COLUMNS
 from test_cli import one_line_error, run_cli, snapshot
 
 WIDTH, HEIGHT = (round(inches * DPI) for inches in FIGURE_INCHES)
@@ -124,6 +125,34 @@ def test_evaluations_are_drawn_where_a_run_has_them(tmp_path: Path) -> None:
         (evaluation,) = [line for line in axes.lines if line.get_label() == "run: evaluation"]
         np.testing.assert_allclose(evaluation.get_xdata(), positions)
         np.testing.assert_allclose(evaluation.get_ydata(), [-300.0, -200.0])
+
+
+def test_a_real_time_runs_achieved_period_is_drawn_below_its_returns(tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    folder = tmp_path / "plant"
+    folder.mkdir()
+    (folder / "config.json").write_text('{"realtime": 0.01}')
+    with (folder / "episodes.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow([*EPISODE_COLUMNS, *REALTIME_COLUMNS])
+        for episode in (1, 2, 3):
+            row = {"episode": episode, "return": -100.0 * episode, "steps": 1000, "total_steps": 1000 * episode,
+                   "wall_seconds": 10.0, "period_median_ms": 10.0 + 0.01 * episode, "period_p99_ms": 10.5 + episode}
+            writer.writerow([row.get(column, 0.5) for column in (*EPISODE_COLUMNS, *REALTIME_COLUMNS)])
+    plain = write_run(tmp_path / "simulated", [-50.0, -40.0], steps=1000)
+    returns, period = learning_curves([folder, plain], x="steps").axes
+    median, p99 = (line for line in period.lines if line.get_linestyle() in ("-", ":"))
+    np.testing.assert_allclose(median.get_xdata(), [1000, 2000, 3000])
+    np.testing.assert_allclose(median.get_ydata(), [10.01, 10.02, 10.03])
+    np.testing.assert_allclose(p99.get_ydata(), [11.5, 12.5, 13.5])
+    (target,) = [line for line in period.lines if line.get_linestyle() == "--"]
+    np.testing.assert_allclose(target.get_ydata(), [10.0, 10.0])
+    # The run's color in both panels.
+    assert matplotlib.colors.to_hex(median.get_color()) == matplotlib.colors.to_hex(returns.lines[0].get_color())
+    assert period.get_ylabel() == "period (ms)"
+    code, _, err = run_cli(["plot", str(folder), "--out", str(tmp_path / "plant.png")], capsys)
+    assert code == 0, err
+    assert_png(tmp_path / "plant.png")
 
 
 @pytest.mark.parametrize("axis", ["episodes", "steps", "time"])

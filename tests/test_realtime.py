@@ -148,7 +148,8 @@ def test_a_rate_that_cannot_be_kept_is_refused(hz: float) -> None:
 def test_a_task_without_a_dt_needs_a_period() -> None:
     with pytest.raises(ConfigError, match=r"^PeDdpgTest/Count-v0 has no dt .*give the real-time period$"):
         RealTime(gym.make("toy_envs:PeDdpgTest/Count-v0"), clock=ManualClock())
-    with pytest.raises(ConfigError, match=r"^PeDdpgTest/Count-v0 has no dt .*task_at_rate can only change"):
+    with pytest.raises(ConfigError, match=r"^PeDdpgTest/Count-v0 has no dt .*only the rate of a task that integrates "
+                                          r"with one can be changed$"):
         task_at_rate("toy_envs:PeDdpgTest/Count-v0", 100)
 
 
@@ -157,7 +158,8 @@ def test_a_mujoco_task_runs_at_its_own_dt_which_cannot_be_changed() -> None:
     own_dt = float(env.unwrapped.dt)  # type: ignore[attr-defined]
     assert own_dt > 0 and RealTime(env, clock=ManualClock()).period == own_dt
     env.close()
-    with pytest.raises(ConfigError, match=r"^InvertedPendulum-v5's dt is computed, not set .*cannot change its rate$"):
+    with pytest.raises(ConfigError, match=r"^InvertedPendulum-v5's dt is computed, not set .*cannot integrate over a "
+                                          r"period of 0.01 s; its own dt is 0.04 s$"):
         task_at_rate("InvertedPendulum-v5", 100)
 
 
@@ -301,3 +303,21 @@ def test_on_the_wall_clock_the_plant_never_runs_ahead_of_its_period() -> None:
     # The n-th action waits for the n-th boundary after the first, whatever the scheduler did.
     assert time.perf_counter() - started >= (steps - 1) * period
     assert plant.timing.steps == steps and len(plant.timing.achieved_periods) == steps
+
+
+def test_the_engines_precise_wait_waits_and_refuses_what_it_cannot() -> None:
+    from pe_ddpg._core import precise_wait
+
+    started = time.perf_counter()
+    precise_wait(0.02, 0.005)
+    assert time.perf_counter() - started >= 0.02  # never early (how late is the benchmark's to measure)
+    started = time.perf_counter()
+    precise_wait(-1.0, 0.001)
+    precise_wait(0.0, 0.0)
+    assert time.perf_counter() - started < 5.0  # at once (the bound only catches a wait for the absolute value)
+    for seconds, spin, message in ((math.nan, 0.001, "seconds must be a number up to a week, got nan"),
+                                   (1e9, 0.001, "seconds must be a number up to a week"),
+                                   (0.01, -1.0, r"spin must be a number of seconds in \[0, a week\], got -1.0"),
+                                   (0.01, math.nan, "spin must be")):
+        with pytest.raises(ValueError, match=message):
+            precise_wait(seconds, spin)

@@ -122,3 +122,7 @@ class ReplayBuffer(_Buffer):
     def __init__(self, capacity: int, obs_shape: _Shape, act_shape: _Shape, *, seed: int | None = None) -> None: ...
     def sample_at(self, positions: _Floats, beta: float = 0.4) -> Batch:
         """The transitions at positions in [0, 1) of the sampling distribution, instead of drawn ones."""
+
+def precise_wait(seconds: float, spin: float) -> None:
+    """Return ``seconds`` after the call (at once if not above 0): the OS's sleep until ``spin`` seconds before,
+    then a busy-wait on the steady clock; without the GIL. ValueError for NaN or more than a week."""

@@ -102,11 +102,15 @@ def config_from_options(options: argparse.Namespace) -> Config:
     changes: dict[str, Any] = {}
     for name, option in (("algo", "algo"), ("env_id", "env"), ("episodes", "episodes"), ("seed", "seed"),
                          ("actors", "actors"), ("shards", "shards"), ("ray_address", "ray_address"),
-                         ("ratio_tolerance", "ratio_tolerance")):
+                         ("ratio_tolerance", "ratio_tolerance"), ("realtime", "realtime")):
         if getattr(options, option, None) is not None:
             changes[name] = getattr(options, option)
     if getattr(options, "free_actors", False):
         changes["ratio_tolerance"] = None
+    if getattr(options, "sequential", False):
+        if getattr(options, "realtime", None) is None:
+            raise ConfigError("--sequential: only for a real-time run (--realtime PERIOD)")
+        changes["realtime_learner"] = "sequential"
     if getattr(options, "tensorboard", False):
         changes["tensorboard"] = True
     for assignment in options.set or ():
@@ -137,7 +141,13 @@ def _train(options: argparse.Namespace) -> int:
     recent = result.returns[-10:]
     print(f"{config.algo} on {config.env_id}: {len(result.returns)} episodes, "
           f"mean return of the last {len(recent)}: {sum(recent) / max(len(recent), 1):.1f}")
-    if result.metrics:
+    if config.realtime is not None:
+        timing = result.metrics
+        print(f"real time at {timing['period_ms']:g} ms: achieved period median {timing['period_median_ms']:.3f} ms, "
+              f"p99 {timing['period_p99_ms']:.3f}, max {timing['period_max_ms']:.3f}; "
+              f"{timing['late_per_1000']:.2f} late steps per 1000; learner {timing['updates_per_second']:.1f} "
+              f"updates/s from its first ({config.realtime_learner})")
+    elif result.metrics:
         print(f"learner: {result.metrics['updates']:.0f} updates, {result.metrics['samples_per_insert']:.1f} "
               f"samples per inserted transition (target {result.metrics['target_samples_per_insert']:g})")
     print(f"results in {result.run_dir}/ (episodes.csv, config.json, checkpoints/)")
@@ -400,6 +410,13 @@ def _parser() -> argparse.ArgumentParser:
     pacing.add_argument("--free-actors", action="store_true",
                         help="with --actors: actors never wait, as in Ape-X (for a plant that cannot pause; a fast "
                              "simulator then outruns the learner)")
+    plant = train.add_argument_group("real time (docs/realtime.md)")
+    plant.add_argument("--realtime", type=float, metavar="PERIOD",
+                       help="drive the task as a plant stepping every PERIOD seconds, with the learner in a thread "
+                            "beside the control loop (Pendulum-v1 integrates over the period: 0.01 is 100 Hz)")
+    plant.add_argument("--sequential", action="store_true",
+                       help="with --realtime: Algorithm 1's updates inside the control loop instead, each step "
+                            "waiting for its update (for comparison)")
     train.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars (<out>/tensorboard)")
     train.add_argument("--quiet", action="store_true", help="no progress line")
     train.add_argument("--list-settings", action="store_true",

@@ -29,15 +29,18 @@ NoiseKind = Literal["ou", "gaussian"]
 WeightNormalization = Literal["buffer", "batch"]
 FinalLayerInit = Literal["lillicrap", "fan_in"]
 Device = Literal["cpu", "cuda"]
+RealtimeLearner = Literal["async", "sequential"]
 
 
 # Settings that change what a run writes, not what it computes.
-OUTPUT_SETTINGS = ("checkpoint_every", "keep_checkpoints", "tensorboard")
+OUTPUT_SETTINGS = ("checkpoint_every", "keep_checkpoints", "tensorboard", "eval_every", "eval_episodes")
 # Settings that only prioritized replay reads. (beta_start is not one: the beta
 # schedule is recorded in episodes.csv, whichever the replay.)
 PRIORITIZATION_SETTINGS = ("prioritization", "alpha", "priority_eps", "weight_normalization")
 # Settings that only TD3's learner reads.
 TD3_SETTINGS = ("policy_delay", "target_noise", "target_noise_clip")
+# Settings that only a real-time run (realtime set) reads.
+REALTIME_SETTINGS = ("realtime_learner",)
 # Settings that only a distributed run (actors set) reads.
 DISTRIBUTED_SETTINGS = ("shards", "ray_address", "weight_sync_every", "chunk_size", "samples_per_insert",
                         "ratio_tolerance", "learner_prefetch", "actor_noise_spread", "remote_timeout")
@@ -183,6 +186,27 @@ class Config:
     tensorboard: bool = False
     """Also write TensorBoard scalars (needs the ``tensorboard`` package)."""
 
+    eval_every: int | None = None
+    """Environment steps between evaluations: ``eval_episodes`` episodes of the deterministic policy, without noise,
+    on an instance of the task of its own, seeded apart from the training one (as the TD3 and LAP papers and
+    Stable-Baselines3's EvalCallback report), written to evaluations.csv; also once at the end of the run. None:
+    no evaluation. Evaluating changes nothing that training computes."""
+
+    eval_episodes: int = 10
+    """Episodes per evaluation (with eval_every)."""
+
+    realtime: float | None = None
+    """Seconds per control period: the task becomes a plant that advances with wall time (pe_ddpg.realtime),
+    stepping every period with the action in force, whether or not the agent has decided; a task that integrates
+    with a settable dt (Pendulum-v1) integrates over the period, its episodes lasting the same plant time. Timing
+    decides what the learner sees, so a real-time run is not bit-reproducible. None: Algorithm 1's loop, the task
+    waiting for the agent."""
+
+    realtime_learner: RealtimeLearner = "async"
+    """With realtime: ``async``, a learner thread that updates as fast as it can from the same replay while the
+    control loop keeps its period (Yuan & Mahmood, 2022); ``sequential``, Algorithm 1's updates inside the control
+    loop, each step waiting for its update (for comparison)."""
+
     device: Device = "cpu"
     """Where the learner's networks live and train: ``cpu``, or ``cuda`` (a CUDA build of torch and a GPU). Acting
     in the environment always runs on the CPU."""
@@ -242,10 +266,11 @@ class Config:
         _check_choice("weight_normalization", self.weight_normalization, WeightNormalization)
         _check_choice("final_layer_init", self.final_layer_init, FinalLayerInit)
         _check_choice("device", self.device, Device)
+        _check_choice("realtime_learner", self.realtime_learner, RealtimeLearner)
         for name in ("episodes", "batch_size", "buffer_size", "replay_period", "torch_threads",
-                     "checkpoint_every", "keep_checkpoints", "policy_delay", "n_step"):
+                     "checkpoint_every", "keep_checkpoints", "policy_delay", "n_step", "eval_episodes"):
             _check_positive(name, getattr(self, name))
-        for name in ("max_episode_steps", "steps"):
+        for name in ("max_episode_steps", "steps", "eval_every"):
             if getattr(self, name) is not None:
                 _check_positive(name, getattr(self, name))
         if len(self.hidden_sizes) != 2:
@@ -276,7 +301,19 @@ class Config:
             raise ConfigError(f"batch_size ({self.batch_size}) is larger than buffer_size ({self.buffer_size})")
         if not 0 <= self.seed < 2**63:  # torch.manual_seed takes a 64-bit signed integer
             raise ConfigError(f"seed must be in [0, 2**63), got {self.seed}")
+        self._check_realtime()
         self._check_distributed()
+
+    def _check_realtime(self) -> None:
+        if self.realtime is None:
+            if self.realtime_learner != Config.realtime_learner:
+                raise ConfigError("realtime_learner: only for a real-time run; set realtime (--realtime PERIOD) too")
+            return
+        if not (math.isfinite(self.realtime) and self.realtime > 0.0):
+            raise ConfigError(f"realtime must be a finite number of seconds above 0, got {self.realtime!r}")
+        if self.actors is not None:
+            raise ConfigError("realtime does not apply with actors: a real-time run drives one plant, with its "
+                              "learner beside it in this process; drop --actors or --realtime")
 
     def _check_distributed(self) -> None:
         for name in ("shards", "weight_sync_every", "chunk_size", "remote_timeout"):
@@ -353,6 +390,8 @@ class Config:
             ignored |= set(TD3_SETTINGS)
         if self.actors is None:
             ignored |= set(DISTRIBUTED_SETTINGS)
+        if self.realtime is None:
+            ignored |= set(REALTIME_SETTINGS)
         mine, theirs = self.to_dict(), other.to_dict()
         return [key for key in mine if key not in ignored and mine[key] != theirs[key]]
 

@@ -9,12 +9,15 @@ import numpy as np
 from gymnasium.wrappers import FlattenObservation, RescaleAction
 
 from .config import Config, ConfigError
+from .realtime import task_with_period
 
 __all__ = ["episode_step_limit", "flat_sizes", "make_env", "task_spaces"]
 
 
 def make_env(config: Config, *, render_mode: str | None = None) -> gym.Env:
-    """The environment of ``config``: observations flattened, actions rescaled to [-1, 1].
+    """The environment of ``config``: observations flattened, actions rescaled to [-1, 1]; for a real-time run
+    the task integrating over the control period (:func:`pe_ddpg.realtime.task_with_period`), which the loop then
+    drives as a plant.
 
     render_mode: gymnasium's (``"rgb_array"`` for a video of the policy); None, as for training, renders nothing.
     Raises ConfigError, saying why, for an unknown id or spaces DDPG cannot use.
@@ -22,7 +25,11 @@ def make_env(config: Config, *, render_mode: str | None = None) -> gym.Env:
     # Passed only when asked for: a task whose constructor takes no render_mode is still made for training.
     rendering: dict[str, Any] = {} if render_mode is None else {"render_mode": render_mode}
     try:
-        env = gym.make(config.env_id, max_episode_steps=config.max_episode_steps, **rendering)
+        if config.realtime is None:
+            env = gym.make(config.env_id, max_episode_steps=config.max_episode_steps, **rendering)
+        else:  # the task integrating over the control period (a task without a dt as it is)
+            env = task_with_period(config.env_id, config.realtime, max_episode_steps=config.max_episode_steps,
+                                   without_dt=True, **rendering)
     except gym.error.DependencyNotInstalled as error:
         if "mujoco" in str(getattr(gym.spec(config.env_id), "entry_point", "")):
             raise ConfigError(f"{config.env_id} needs MuJoCo: pip install 'pe-ddpg[mujoco]'") from None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -17,8 +18,9 @@ from .agent import Agent, torch_settings
 from .checkpoint import read_agent_state
 from .config import Config, ConfigError
 from .envs import make_env
+from .run_folder import RunFolder
 
-__all__ = ["VIDEO_SUFFIXES", "Evaluation", "Recording", "evaluate", "load_agent", "record_video"]
+__all__ = ["VIDEO_SUFFIXES", "Evaluation", "PeriodicEvaluation", "Recording", "evaluate", "load_agent", "record_video"]
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 
@@ -54,18 +56,69 @@ def evaluate(agent: Agent, config: Config, episodes: int = 10, seed: int = 0) ->
     if episodes < 1:
         raise ValueError(f"episodes must be positive, got {episodes}")
     env = make_env(config)
+    try:
+        with torch_settings(config.torch_threads, None):
+            return _episodes(env, agent.act, episodes, seed)
+    finally:
+        env.close()
+
+
+def _episodes(env: gym.Env, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int) -> Evaluation:
     returns = []
-    with torch_settings(config.torch_threads, None):
-        for episode in range(episodes):
-            obs, _ = env.reset(seed=seed if episode == 0 else None)
-            total, done = 0.0, False
-            while not done:
-                obs, reward, terminated, truncated, _ = env.step(agent.act(obs))
-                total += float(reward)
-                done = terminated or truncated
-            returns.append(total)
-    env.close()
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed if episode == 0 else None)
+        total, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(act(obs))
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
     return Evaluation(returns)
+
+
+EVALUATION_STREAM = 1
+"""The spawn key of the evaluations' seeds under the run's seed: SeedSequence(seed, spawn_key=(1, k)) seeds the k-th
+evaluation, a stream apart from the four that training draws from SeedSequence(seed)."""
+
+
+class PeriodicEvaluation:
+    """A run's evaluation episodes (Config.eval_every, eval_episodes), on an instance of the task of its own, written
+    to the run folder's evaluations.csv.
+
+    An evaluation is due at the first episode end at or after each multiple of eval_every steps, and at the end of
+    the run. The k-th evaluation of a run seeds its first reset from a stream of its own, so a resumed run
+    evaluates as one never stopped, and nothing here touches what training draws. Training loops ask :meth:`due`
+    after each episode and then call :meth:`run` (with their learner still, so that one policy plays every episode).
+    """
+
+    def __init__(self, config: Config, folder: RunFolder) -> None:
+        if config.eval_every is None:
+            raise ValueError("eval_every is not set")
+        self.every, self.episodes, self.seed = config.eval_every, config.eval_episodes, config.seed
+        self.folder = folder
+        done = folder.read_evaluations()  # on resume, those up to the checkpoint
+        self.count = len(done)
+        self.last_steps = int(done[-1]["total_steps"]) if done else 0
+        self.env = make_env(config)
+
+    def due(self, total_steps: int, *, ending: bool) -> bool:
+        """Whether a multiple of eval_every lies in (the last evaluation's step, total_steps], or the run is ending
+        past its last evaluation."""
+        crossed = total_steps // self.every > self.last_steps // self.every
+        return crossed or (ending and total_steps != self.last_steps)
+
+    def run(self, act: Callable[[np.ndarray], np.ndarray], episode: int, total_steps: int) -> dict[str, float]:
+        """Evaluate ``act`` after episode ``episode`` (at total_steps) and append its row to evaluations.csv."""
+        sequence = np.random.SeedSequence(self.seed, spawn_key=(EVALUATION_STREAM, self.count))
+        result = _episodes(self.env, act, self.episodes, int(sequence.generate_state(1)[0]))
+        row = {"episode": episode, "total_steps": total_steps, "mean_return": result.mean,
+               "std_return": result.std, "min_return": min(result.returns), "max_return": max(result.returns)}
+        self.folder.append_evaluation(row)
+        self.count, self.last_steps = self.count + 1, total_steps
+        return row
+
+    def close(self) -> None:
+        self.env.close()
 
 
 @dataclass(frozen=True)

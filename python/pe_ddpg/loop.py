@@ -5,6 +5,12 @@ proportion to the TD errors and weights the batch; DDPG's samples uniformly,
 weights every transition 1 and ignores the priority updates. TD3 and the other
 prioritizations change the agent and the buffer, not the loop; n-step returns
 change what each environment step stores (pe_ddpg.nstep).
+
+A real-time run (``realtime``) drives the task as a plant that steps at its
+period whether or not the agent has decided (pe_ddpg.realtime), and its
+updates are made by a learner thread beside the control loop rather than
+between its steps (pe_ddpg.learner); the loop is the same, the learner that
+it hands each step to differs.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -22,11 +29,14 @@ from .buffers import make_buffer
 from .checkpoint import read_checkpoint, read_newest_intact, write_checkpoint
 from .config import Config
 from .envs import episode_step_limit, flat_sizes, make_env
+from .evaluate import PeriodicEvaluation
+from .learner import make_learner, realtime_metrics, realtime_record
 from .noise import ExplorationNoise
 from .nstep import NStepReturns
 from .progress import RunProgress, progress_style
+from .realtime import RealTime
 from .run_folder import RunFolder, TrainResult, default_run_path, require_resumable
-from .stats import BetaSchedule, UpdateStats, episode_record
+from .stats import BetaSchedule, episode_record
 
 __all__ = ["train_in_process"]
 
@@ -34,7 +44,8 @@ __all__ = ["train_in_process"]
 def train_in_process(config: Config, *, out: str | Path | None, resume: bool, progress: bool | None,
                       stop_after: int | None, on_episode: Callable[[dict[str, float]], None] | None) -> TrainResult:
     """pe_ddpg.train's single-process loop (see :func:`pe_ddpg.train` for the arguments)."""
-    env = make_env(config)
+    env: gym.Env = make_env(config)
+    evaluation: PeriodicEvaluation | None = None
     try:
         # Everything that can refuse (environment, networks, buffer, checkpoint)
         # is made before the run folder is written, so a refusal leaves nothing behind.
@@ -64,8 +75,15 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
             random_actions.bit_generator.state = checkpoint.rng_states["random_actions"]
             env.unwrapped.np_random.bit_generator.state = checkpoint.rng_states["env"]
             episodes_done, total_steps = checkpoint.episodes_done, checkpoint.total_steps
+        if config.realtime is not None:
+            env = RealTime(env, config.realtime)
         # On resume, episodes after the checkpoint (or all, without one) are done again.
         run = RunFolder.create(path, config, resume=resume, episodes_done=episodes_done)
+        try:
+            evaluation = PeriodicEvaluation(config, run) if config.eval_every is not None else None
+        except BaseException:
+            run.discard()
+            raise
     except BaseException:
         env.close()
         raise
@@ -86,46 +104,52 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
     def steps_spent() -> bool:
         return config.steps is not None and total_steps >= config.steps
 
+    learner = make_learner(config, agent, buffer, beta_at)
     try:
-        while episodes_done < stop_at and not steps_spent():
-            started = time.perf_counter()
-            episode_return, episode_steps, stats = 0.0, 0, UpdateStats()
-            obs, _ = env.reset()
-            noise.reset()
-            for step in range(steps_per_episode):
-                if total_steps < config.random_steps:
-                    action = random_actions.uniform(-1.0, 1.0, act_dim).astype(np.float32)
-                else:
-                    action = np.clip(agent.act(obs) + noise.sample(), -1.0, 1.0).astype(np.float32)
-                next_obs, reward, terminated, truncated, _ = env.step(action)
-                total_steps += 1
-                episode_return += float(reward)
-                episode_steps += 1
-                ends = bool(terminated or truncated or steps_spent() or step == steps_per_episode - 1)
-                for transition in returns.step(obs, action, float(reward), next_obs, terminated=bool(terminated),
-                                               episode_ends=ends):
-                    buffer.add(*transition)
+        with learner.running():
+            while episodes_done < stop_at and not steps_spent():
+                started = time.perf_counter()
+                episode_return, episode_steps = 0.0, 0
+                steps_before = env.timing.steps if isinstance(env, RealTime) else 0
+                obs, _ = env.reset()
+                noise.reset()
+                for step in range(steps_per_episode):
+                    if total_steps < config.random_steps:
+                        action = random_actions.uniform(-1.0, 1.0, act_dim).astype(np.float32)
+                    else:
+                        action = np.clip(learner.act(obs) + noise.sample(), -1.0, 1.0).astype(np.float32)
+                    next_obs, reward, terminated, truncated, _ = env.step(action)
+                    total_steps += 1
+                    episode_return += float(reward)
+                    episode_steps += 1
+                    ends = bool(terminated or truncated or steps_spent() or step == steps_per_episode - 1)
+                    for transition in returns.step(obs, action, float(reward), next_obs,
+                                                   terminated=bool(terminated), episode_ends=ends):
+                        buffer.add(*transition)
+                    learner.step_taken(total_steps)  # Algorithm 1's update every replay_period steps, or none
+                    obs = next_obs
+                    if ends:
+                        break
 
-                if total_steps >= config.learning_starts and total_steps % config.replay_period == 0:
-                    beta = beta_at(total_steps)
-                    batch = buffer.sample(config.batch_size, beta=beta)
-                    update = agent.update(batch)
-                    buffer.update_priorities(batch.indices, update.td_errors, generations=batch.generations)
-                    stats.record(update, beta)
-
-                obs = next_obs
-                if ends:
-                    break
-
-            episodes_done += 1
-            record = episode_record(episodes_done, episode_return, episode_steps, total_steps,
-                                    time.perf_counter() - started, stats)
-            run.append_episode(record)
-            display.show(record, run.returns)
-            if on_episode is not None:
-                on_episode(record)
-            if episodes_done % config.checkpoint_every == 0 or episodes_done == stop_at or steps_spent():
-                save_checkpoint()
+                episodes_done += 1
+                seconds = time.perf_counter() - started
+                stats = learner.take_stats()
+                record = episode_record(episodes_done, episode_return, episode_steps, total_steps, seconds, stats)
+                if isinstance(env, RealTime):
+                    record.update(realtime_record(env.timing.summary(since=steps_before), stats.updates / seconds))
+                run.append_episode(record)
+                display.show(record, run.returns)
+                if on_episode is not None:
+                    on_episode(record)
+                ending = episodes_done == episode_budget or steps_spent()
+                evaluating = evaluation is not None and evaluation.due(total_steps, ending=ending)
+                checkpointing = episodes_done % config.checkpoint_every == 0 or episodes_done == stop_at or ending
+                if evaluating or checkpointing:
+                    with learner.paused():  # one policy for the whole evaluation; a consistent checkpoint
+                        if evaluation is not None and evaluating:
+                            evaluation.run(learner.act, episodes_done, total_steps)
+                        if checkpointing:
+                            save_checkpoint()
     except BaseException:
         if episodes_done == first_episode:
             run.discard()  # a run that failed before its first episode leaves no folder behind
@@ -133,5 +157,8 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
     finally:
         display.close()
         env.close()
+        if evaluation is not None:
+            evaluation.close()
         run.close()
-    return TrainResult(run_dir=run.path, config=config, agent=agent, episodes=run.read_episodes())
+    metrics = realtime_metrics(env.timing.summary(), learner) if isinstance(env, RealTime) else {}
+    return TrainResult(run_dir=run.path, config=config, agent=agent, episodes=run.read_episodes(), metrics=metrics)

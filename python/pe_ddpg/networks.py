@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -45,6 +47,22 @@ class Actor(nn.Module):
         x = torch.relu(self.hidden1(obs))
         x = torch.relu(self.hidden2(x))
         return torch.tanh(self.output(x))
+
+    def numpy_weights(self) -> list[np.ndarray]:
+        """Copies of the weights and biases, layer by layer, as float32 arrays on the CPU: what
+        :meth:`numpy_forward` computes with."""
+        return [parameter.detach().cpu().numpy().astype(np.float32, copy=True) for parameter in self.parameters()]
+
+    @staticmethod
+    def numpy_forward(weights: Sequence[np.ndarray], obs: np.ndarray) -> np.ndarray:
+        """mu(obs) for one observation, in numpy, from :meth:`numpy_weights`: the same function as
+        :meth:`forward` (to float32 rounding), for a control loop that acts beside a learner. A module call costs
+        about 210 us of Python at batch 1 here, this 40, and the Python is what the learner's thread waits for."""
+        w1, b1, w2, b2, w3, b3 = weights
+        x = np.maximum(w1 @ np.asarray(obs, dtype=np.float32) + b1, 0.0)
+        x = np.maximum(w2 @ x + b2, 0.0)
+        action: np.ndarray = np.tanh(w3 @ x + b3)
+        return action
 
 
 class Critic(nn.Module):

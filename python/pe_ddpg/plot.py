@@ -6,7 +6,9 @@ folder (``runs/`` inside, as ``pe-ddpg reproduce``, ``sweep`` and ``study`` writ
 variant: the mean over seeds of the seeds' running means, with a band that is the 95% percentile bootstrap
 interval of that mean over seeds (the interval the study reports use, :func:`pe_ddpg.report.bootstrap_interval`),
 on a grid of at most GRID_POINTS positions shared by the seeds. A run whose folder has an evaluations.csv
-(evaluation episodes, EVALUATION_COLUMNS) gets its evaluation returns drawn beside, as markers.
+(evaluation episodes, EVALUATION_COLUMNS) gets its evaluation returns drawn beside, as markers. Where a run is a
+real-time one (``pe-ddpg train --realtime``), a panel below shows its achieved control period per episode (median
+and p99, PERIOD_COLUMNS) against the target period.
 
 A run still writing can be plotted: a torn last line of its episodes.csv is left out.
 """
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import os
 import re
 from collections.abc import Sequence
@@ -32,8 +35,8 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-__all__ = ["DPI", "EVALUATION_COLUMNS", "FIGURE_INCHES", "X_AXES", "RunCurve", "XAxis", "learning_curves", "plot_runs",
-           "read_run", "read_study"]
+__all__ = ["DPI", "EVALUATION_COLUMNS", "FIGURE_INCHES", "PERIOD_COLUMNS", "X_AXES", "RunCurve", "XAxis",
+           "learning_curves", "plot_runs", "read_run", "read_study"]
 
 XAxis = Literal["episodes", "steps", "time"]
 X_AXES: tuple[str, ...] = get_args(XAxis)
@@ -45,6 +48,9 @@ DPI = 100
 EVALUATIONS_FILE = "evaluations.csv"
 EVALUATION_COLUMNS = ("total_steps", "mean_return")
 """The columns of evaluations.csv that are drawn: the training step of each evaluation and its mean return."""
+PERIOD_COLUMNS = ("period_median_ms", "period_p99_ms")
+"""The columns of a real-time run's episodes.csv drawn in the period panel: the achieved control period's median and
+99th percentile over each episode."""
 
 # A study names its runs <variant>-seedNN (reproduce, sweep) or <task>__<variant>__seedNN (study).
 _SEEDED_NAME = re.compile(r"(?P<variant>.+?)(?:-|__)seed\d+")
@@ -62,6 +68,10 @@ class RunCurve:
     """Seconds of training when each episode ended (episodes.csv's per-episode wall_seconds, summed)."""
     evaluation_steps: np.ndarray | None = None
     evaluation_returns: np.ndarray | None = None
+    period_median_ms: np.ndarray | None = None
+    """A real-time run's achieved control period per episode, median and p99 (None for other runs)."""
+    period_p99_ms: np.ndarray | None = None
+    target_period_ms: float | None = None
 
     def x(self, axis: XAxis) -> np.ndarray:
         """Where each episode ends on ``axis``."""
@@ -86,13 +96,32 @@ def read_run(path: Path) -> RunCurve:
     """The curves of the run folder ``path``; ConfigError where it has no episodes.csv or no episode in it."""
     if not (path / "episodes.csv").is_file():
         raise ConfigError(f"{path}: no episodes.csv, so not a run folder (nor a study's folder: no runs/ in it)")
-    episodes = _read_table(path / "episodes.csv", ("episode", "return", "total_steps", "wall_seconds"))
+    realtime = _header(path / "episodes.csv").issuperset(PERIOD_COLUMNS)
+    columns = ("episode", "return", "total_steps", "wall_seconds", *(PERIOD_COLUMNS if realtime else ()))
+    episodes = _read_table(path / "episodes.csv", columns)
     evaluations = (_read_table(path / EVALUATIONS_FILE, EVALUATION_COLUMNS)
                    if (path / EVALUATIONS_FILE).is_file() else None)
     return RunCurve(path.name, episodes["episode"], episodes["return"], episodes["total_steps"],
                     np.cumsum(episodes["wall_seconds"]),
                     evaluations["total_steps"] if evaluations else None,
-                    evaluations["mean_return"] if evaluations else None)
+                    evaluations["mean_return"] if evaluations else None,
+                    episodes["period_median_ms"] if realtime else None,
+                    episodes["period_p99_ms"] if realtime else None,
+                    _target_period_ms(path) if realtime else None)
+
+
+def _header(path: Path) -> set[str]:
+    with path.open(newline="") as handle:
+        return set(next(csv.reader(handle), []))
+
+
+def _target_period_ms(run: Path) -> float | None:
+    """The run's real-time period from its config.json, in ms (None where it cannot be read)."""
+    try:
+        period = json.loads((run / "config.json").read_text()).get("realtime")
+    except (OSError, ValueError):
+        return None
+    return 1e3 * float(period) if isinstance(period, int | float) else None
 
 
 def plot_runs(paths: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str], *, x: XAxis = "episodes",
@@ -128,22 +157,39 @@ def learning_curves(paths: Sequence[str | os.PathLike[str]], *, x: XAxis = "epis
     inputs = [Path(path) for path in paths]
     read = [(path, read_study(path) if (path / "runs").is_dir() else read_run(path)) for path in inputs]
     figure = _figure()
-    axes = figure.subplots()
+    realtime = any(run.period_p99_ms is not None for _, content in read
+                   for run in ([content] if isinstance(content, RunCurve) else
+                               [seed for seeds in content.values() for seed in seeds]))
+    if realtime:
+        axes, period_axes = figure.subplots(2, 1, sharex=True, height_ratios=(3, 1))
+    else:
+        axes, period_axes = figure.subplots(), None
     rng = np.random.default_rng(0)
     for path, content in read:
         if isinstance(content, RunCurve):
-            _draw_run(axes, content, x, window)
+            color = _draw_run(axes, content, x, window)
+            if period_axes is not None:
+                _draw_period(period_axes, content, x, color, content.name)
             continue
         for variant, seeds in content.items():
-            _draw_variant(axes, variant if len(inputs) == 1 else f"{path.name}: {variant}", seeds, x, window, rng)
+            label = variant if len(inputs) == 1 else f"{path.name}: {variant}"
+            color = _draw_variant(axes, label, seeds, x, window, rng)
+            if period_axes is not None:
+                for index, seed in enumerate(seeds):
+                    _draw_period(period_axes, seed, x, color, label if index == 0 else None)
     title = f"Return per episode (faint) and its running mean over {window} episodes"
     if any(not isinstance(content, RunCurve) for _, content in read):
         title += "\nstudies: mean over seeds of the running means, band: its 95% bootstrap interval over seeds"
     axes.set_title(title, fontsize=10)
-    axes.set_xlabel(X_LABELS[x])
     axes.set_ylabel("return")
     axes.grid(alpha=0.3)
     axes.legend(fontsize=8)
+    if period_axes is not None:
+        period_axes.set_ylabel("period (ms)")
+        period_axes.set_title("achieved control period per episode: median (solid), p99 (dotted); target dashed",
+                              fontsize=9)
+        period_axes.grid(alpha=0.3)
+    (period_axes if period_axes is not None else axes).set_xlabel(X_LABELS[x])
     figure.tight_layout()
     return figure
 
@@ -169,7 +215,23 @@ def _figure() -> Figure:
     return Figure(figsize=FIGURE_INCHES, dpi=DPI)
 
 
-def _draw_run(axes: Axes, run: RunCurve, x: XAxis, window: int) -> None:
+def _hex(color: object) -> str:
+    from matplotlib.colors import to_hex
+
+    return to_hex(color)  # type: ignore[arg-type]
+
+
+def _draw_period(axes: Axes, run: RunCurve, x: XAxis, color: str, label: str | None) -> None:
+    if run.period_median_ms is None or run.period_p99_ms is None:
+        return  # a run of another kind beside real-time ones
+    positions = run.x(x)
+    axes.plot(positions, run.period_median_ms, color=color, linewidth=1.2, label=label)
+    axes.plot(positions, run.period_p99_ms, ":", color=color, linewidth=1.2)
+    if run.target_period_ms is not None:
+        axes.axhline(run.target_period_ms, color="0.4", linestyle="--", linewidth=0.8)
+
+
+def _draw_run(axes: Axes, run: RunCurve, x: XAxis, window: int) -> str:
     # The running mean takes the next color of the axes' cycle; the run's other lines share it.
     positions = run.x(x)
     (line,) = axes.plot(positions, run.running_mean(window), linewidth=1.6, label=run.name)
@@ -177,10 +239,11 @@ def _draw_run(axes: Axes, run: RunCurve, x: XAxis, window: int) -> None:
     if run.evaluation_returns is not None:
         axes.plot(run.evaluation_x(x), run.evaluation_returns, "o--", color=line.get_color(), markersize=4,
                   linewidth=1.0, label=f"{run.name}: evaluation")
+    return _hex(line.get_color())
 
 
 def _draw_variant(axes: Axes, label: str, seeds: list[RunCurve], x: XAxis, window: int,
-                  rng: np.random.Generator) -> None:
+                  rng: np.random.Generator) -> str:
     start = max(float(run.x(x)[0]) for run in seeds)
     end = min(float(run.x(x)[-1]) for run in seeds)
     if start > end:
@@ -205,6 +268,7 @@ def _draw_variant(axes: Axes, label: str, seeds: list[RunCurve], x: XAxis, windo
         returns = np.mean([np.asarray(run.evaluation_returns)[:count] for run in evaluated], axis=0)
         axes.plot(positions, returns, "o--", color=color, markersize=4, linewidth=1.0,
                   label=f"{label}: evaluation (mean over {len(evaluated)} seeds)")
+    return _hex(color)
 
 
 def _read_table(path: Path, columns: Sequence[str]) -> dict[str, np.ndarray]:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import math
 import numbers
+import statistics
 import time
 from array import array
 from dataclasses import dataclass
@@ -33,10 +34,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import TransformReward
 
+from ._core import precise_wait
 from .config import ConfigError
 
 __all__ = ["PROBE_STEPS", "Clock", "ManualClock", "RealTime", "Timing", "TimingSummary", "WallClock",
-           "realtime_task", "task_at_rate"]
+           "realtime_task", "task_at_rate", "task_with_period"]
 
 ObsType = TypeVar("ObsType")
 ActType = TypeVar("ActType")
@@ -63,14 +65,15 @@ class Clock(Protocol):
 
 
 class WallClock:
-    """``time.perf_counter`` and a sleep precise to microseconds.
+    """``time.perf_counter`` and a wait precise to microseconds, which leaves the GIL to other threads.
 
     ``time.sleep`` alone wakes late: Linux adds its timer slack (50 us for a normal thread) and the scheduler's
     wake-up latency, which on a busy 2-core machine measured 87 us at the median, 0.6 ms at p99 and 2.5 ms at worst
-    for a 2 ms sleep. So the clock sleeps coarsely until ``spin`` seconds before the deadline (1 ms by default,
-    above that p99) and busy-waits the rest on perf_counter. The spin is a pure loop, not ``time.sleep(0)``: a zero
-    sleep yields the CPU and there took 66 us at the median and up to 6 ms. The cost is up to ``spin`` of one core
-    per period, and the spinning thread holds the GIL for at most that long.
+    for a 2 ms sleep. So the clock sleeps until ``spin`` seconds before the deadline (1 ms by default, above that
+    p99) and busy-waits the rest, in the engine (``pe_ddpg._core.precise_wait``) with the GIL released: a learner
+    thread beside the control loop keeps running through the wait. A busy-wait in Python would hold the GIL for
+    up to ``spin`` every period; beside the default preset's learner at 100 Hz that cost the learner a tenth of
+    its updates. The cost is up to ``spin`` of one core per period.
     """
 
     def __init__(self, spin: float = 0.001) -> None:
@@ -80,11 +83,8 @@ class WallClock:
         return time.perf_counter()
 
     def sleep_until(self, deadline: float) -> None:
-        coarse = deadline - self.spin - time.perf_counter()
-        if coarse > 0:
-            time.sleep(coarse)
-        while time.perf_counter() < deadline:
-            pass
+        # A duration, not the moment: the engine's steady clock need not share perf_counter's origin.
+        precise_wait(deadline - time.perf_counter(), self.spin)
 
 
 class ManualClock:
@@ -113,8 +113,9 @@ class ManualClock:
 class TimingSummary:
     """The action cycle over a span of steps, as SenseAct reports it beside the returns.
 
-    The errors are |achieved period - period| in seconds over the steps that had a previous action in their
-    episode (NaN when none did); a late step's achieved period includes the periods it missed.
+    The achieved periods and their errors |achieved period - period| are in seconds, over the steps that had a
+    previous action in their episode (NaN when none did); a late step's achieved period includes the periods it
+    missed.
     """
 
     period: float
@@ -124,6 +125,9 @@ class TimingSummary:
     max_error: float
     late_steps: int
     late_periods: int
+    median_period: float
+    p99_period: float
+    max_period: float
 
     @property
     def late_per_1000(self) -> float:
@@ -175,13 +179,16 @@ class Timing:
         """The steps from step number ``since`` on (0: all of them)."""
         late = np.frombuffer(self._late[since:], dtype=np.int64)
         achieved = np.frombuffer(self._achieved[since:since + len(late)], dtype=np.float64)
-        errors = np.abs(achieved[~np.isnan(achieved)] - self.period)
+        periods = achieved[~np.isnan(achieved)]
+        errors = np.abs(periods - self.period)
         if errors.size:
             median, p99, worst = (float(value) for value in np.percentile(errors, [50, 99, 100]))
+            period_quantiles = [float(value) for value in np.percentile(periods, [50, 99, 100])]
         else:
             median = p99 = worst = math.nan
+            period_quantiles = [math.nan] * 3
         return TimingSummary(self.period, int(late.size), median, p99, worst,
-                             int(np.count_nonzero(late)), int(late.sum()))
+                             int(np.count_nonzero(late)), int(late.sum()), *period_quantiles)
 
 
 class RealTime(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
@@ -265,7 +272,9 @@ class RealTime(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
         result = self.env.step(action)
         self._probe.append(self.clock.now() - started)
         if len(self._probe) == PROBE_STEPS:
-            self.task_step_time = float(np.median(self._probe))
+            # statistics, not numpy: np.median's first call imports numpy's lazily loaded modules, which once took
+            # over 100 ms here, inside the plant's 11th period.
+            self.task_step_time = float(statistics.median(self._probe))
             if self.task_step_time >= self.period:
                 raise ConfigError(
                     f"{_task_name(self.env)} takes {self.task_step_time * 1e3:.3g} ms per step (median of its first "
@@ -284,29 +293,47 @@ def task_at_rate(env_id: str, hz: float, *, scale_reward: bool = True, **make_kw
     same behaviour; scaled, a return is the same integral of cost over plant time at any rate and compares with the
     task's published returns. At the task's own rate it is the task unchanged. ``make_kwargs`` go to gym.make.
     """
-    rate = _positive_finite(hz, "hz")
+    return task_with_period(env_id, 1.0 / _positive_finite(hz, "hz"), scale_reward=scale_reward,
+                            **make_kwargs)
+
+
+def task_with_period(env_id: str, period: float, *, scale_reward: bool = True, max_episode_steps: int | None = None,
+                     without_dt: bool = False, **make_kwargs: Any) -> gym.Env[Any, Any]:
+    """:func:`task_at_rate` by the period (dt = ``period`` seconds, exactly as given), for a training run.
+
+    max_episode_steps: the time limit in steps at this period (None: the task's own, scaled to the same plant
+    time). without_dt: a task with no dt at all (a plant of one's own, stepping as the world does) is made as it is,
+    rather than refused.
+    """
+    dt = _positive_finite(period, "period")
     try:
-        native = gym.make(env_id, **make_kwargs)
+        native = gym.make(env_id, max_episode_steps=max_episode_steps, **make_kwargs)
+    except gym.error.DependencyNotInstalled:
+        raise  # the caller knows which extra it needs
     except gym.error.Error as error:
         raise ConfigError(f"cannot make environment {env_id!r}: {error}") from None
+    if without_dt and getattr(native.unwrapped, "dt", None) is None:
+        return native
     try:
-        own_dt = _own_dt(native, "task_at_rate can only change the rate of a task that integrates with one")
+        own_dt = _own_dt(native, "only the rate of a task that integrates with one can be changed")
     except ConfigError:
         native.close()
         raise
-    dt = 1.0 / rate
     if dt == own_dt:
         return native
     limit = native.spec.max_episode_steps if native.spec else None
     native.close()
-    steps = None if limit is None else max(1, round(limit * own_dt * rate))
+    steps = max_episode_steps
+    if steps is None and limit is not None:
+        steps = max(1, round(limit * own_dt / dt))
     env = gym.make(env_id, max_episode_steps=steps, **make_kwargs)
     try:
         env.unwrapped.dt = dt  # type: ignore[attr-defined]
     except AttributeError:
         env.close()
         raise ConfigError(f"{env_id}'s dt is computed, not set (MuJoCo tasks derive it from the model's timestep "
-                          "and frame skip): task_at_rate cannot change its rate") from None
+                          f"and frame skip), so it cannot integrate over a period of {dt:g} s; its own dt is "
+                          f"{own_dt:g} s") from None
     if scale_reward:
         scale = dt / own_dt
         return TransformReward(env, lambda reward: float(reward) * scale)

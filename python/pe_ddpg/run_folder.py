@@ -25,9 +25,9 @@ if TYPE_CHECKING:
 
 _log = logging.getLogger("pe_ddpg")
 
-__all__ = ["DISTRIBUTED_COLUMNS", "EPISODE_COLUMNS", "RESUMABLE_CHANGES", "RunFolder", "TrainResult",
-           "default_run_path", "episode_columns", "require_folder_path", "require_resumable", "resume_refusal",
-           "saved_config"]
+__all__ = ["DISTRIBUTED_COLUMNS", "EPISODE_COLUMNS", "EVALUATION_COLUMNS", "REALTIME_COLUMNS", "RESUMABLE_CHANGES",
+           "RunFolder", "TrainResult", "default_run_path", "episode_columns", "require_folder_path",
+           "require_resumable", "resume_refusal", "saved_config"]
 
 EPISODE_COLUMNS = ("episode", "return", "steps", "total_steps", "wall_seconds", "td_abs_sum", "td_abs_std",
                    "critic_loss", "actor_loss", "beta")
@@ -36,6 +36,13 @@ EPISODE_COLUMNS = ("episode", "return", "steps", "total_steps", "wall_seconds", 
 # episode, the learner's updates when the episode came in, and the samples per
 # inserted transition achieved by then.
 DISTRIBUTED_COLUMNS = ("actor", "updates", "samples_per_insert")
+# A real-time run adds these: its achieved control period (median, p99 and max, in milliseconds), the p99 of
+# |achieved - target| (what the period's bar is on), late steps per 1,000 and the learner's updates per second,
+# each over the episode.
+REALTIME_COLUMNS = ("period_median_ms", "period_p99_ms", "period_max_ms", "period_error_p99_ms", "late_per_1000",
+                    "updates_per_second")
+# evaluations.csv: one row per evaluation, after the episode that ended at total_steps.
+EVALUATION_COLUMNS = ("episode", "total_steps", "mean_return", "std_return", "min_return", "max_return")
 
 # Settings that may differ between a checkpoint and the run that resumes it:
 # they change how long the run goes on, what it writes, or where and how fast
@@ -55,7 +62,8 @@ class TrainResult:
     episodes: list[dict[str, float]]
     """One row per episode, as in episodes.csv."""
     metrics: dict[str, float] = field(default_factory=dict)
-    """Totals of a distributed run (the learner's updates, the achieved samples per insert); empty otherwise."""
+    """Totals of a distributed run (the learner's updates, the achieved samples per insert) or of a real-time run
+    (its achieved period, late steps and the learner's updates per second); empty otherwise."""
 
     @property
     def returns(self) -> list[float]:
@@ -173,7 +181,9 @@ def _incompatibility(saved: Config, requested: Config) -> str | None:
 
 def episode_columns(config: Config) -> tuple[str, ...]:
     """The columns of a run's episodes.csv."""
-    return EPISODE_COLUMNS if config.actors is None else EPISODE_COLUMNS + DISTRIBUTED_COLUMNS
+    if config.actors is not None:
+        return EPISODE_COLUMNS + DISTRIBUTED_COLUMNS
+    return EPISODE_COLUMNS if config.realtime is None else EPISODE_COLUMNS + REALTIME_COLUMNS
 
 
 def default_run_path(config: Config) -> Path:
@@ -193,6 +203,7 @@ class RunFolder:
         self.checkpoints = path / "checkpoints"
         self.columns = episode_columns(config)
         self._csv_path = path / "episodes.csv"
+        self._evaluations_path = path / "evaluations.csv"
         self.returns: list[float] = []
         self._tensorboard: Any = _summary_writer(path / "tensorboard") if config.tensorboard else None
 
@@ -228,6 +239,9 @@ class RunFolder:
             config_text = json.dumps(config.to_dict(), indent=2).encode()
             atomic_write(path / "config.json", lambda handle: handle.write(config_text))
             folder._rewrite(rows[:episodes_done])
+            if resume and folder._evaluations_path.exists():  # the evaluations after the checkpoint are done again
+                evaluations = [row for row in _read_rows(folder._evaluations_path) if row["episode"] <= episodes_done]
+                _write_rows(folder._evaluations_path, EVALUATION_COLUMNS, evaluations)
             if resume:
                 set_aside_after(folder.checkpoints, episodes_done)
         except BaseException:
@@ -254,6 +268,18 @@ class RunFolder:
     def read_episodes(self) -> list[dict[str, float]]:
         return _read_rows(self._csv_path)
 
+    def append_evaluation(self, record: dict[str, float]) -> None:
+        """One row of evaluations.csv (written with its header the first time)."""
+        if not self._evaluations_path.exists():
+            _write_rows(self._evaluations_path, EVALUATION_COLUMNS, [])
+        with self._evaluations_path.open("a", newline="") as handle:
+            csv.writer(handle).writerow([_format(record[column]) for column in EVALUATION_COLUMNS])
+        if self._tensorboard is not None:
+            self._tensorboard.add_scalar("evaluation/mean_return", record["mean_return"], int(record["total_steps"]))
+
+    def read_evaluations(self) -> list[dict[str, float]]:
+        return _read_rows(self._evaluations_path) if self._evaluations_path.exists() else []
+
     def close(self) -> None:
         if self._tensorboard is not None:
             self._tensorboard.close()
@@ -262,12 +288,17 @@ class RunFolder:
             self._lock = None
 
     def _rewrite(self, rows: list[dict[str, float]]) -> None:
-        def write(handle: Any) -> None:
-            lines = [",".join(self.columns)]
-            lines += [",".join(_format(row[column]) for column in self.columns) for row in rows]
-            handle.write(("\n".join(lines) + "\n").encode())
+        _write_rows(self._csv_path, self.columns, rows)
 
-        atomic_write(self._csv_path, write)
+
+def _write_rows(path: Path, columns: tuple[str, ...], rows: list[dict[str, float]]) -> None:
+    """A CSV file of ``rows`` under its header, written atomically."""
+    def write(handle: Any) -> None:
+        lines = [",".join(columns)]
+        lines += [",".join(_format(row[column]) for column in columns) for row in rows]
+        handle.write(("\n".join(lines) + "\n").encode())
+
+    atomic_write(path, write)
 
 
 def require_folder_path(path: Path) -> None:

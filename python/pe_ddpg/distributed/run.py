@@ -30,6 +30,7 @@ from ..buffers import load_buffer, make_buffer
 from ..checkpoint import Checkpoint, CheckpointError, read_checkpoint, read_newest_intact, shard_file, write_checkpoint
 from ..config import Config, ConfigError
 from ..envs import episode_step_limit, flat_sizes, make_env
+from ..evaluate import PeriodicEvaluation
 from ..progress import RunProgress, progress_style
 from ..run_folder import RunFolder, TrainResult, default_run_path, require_resumable
 from ..stats import BetaSchedule, UpdateStats, episode_record
@@ -151,6 +152,8 @@ class _Run:
         sampling_rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(LEARNER_STREAM,)))
         if "learner" in rng_states:
             sampling_rng.bit_generator.state = rng_states["learner"]
+        # On the driver, between learner steps: the agent is still while it plays.
+        self.evaluation = PeriodicEvaluation(config, folder) if config.eval_every is not None else None
         # Named for a look from outside (ray.util.list_named_actors): <run>/shard<k>, <run>/actor<i>.
         token = uuid.uuid4().hex[:8]
         shard_class = ray.remote(max_restarts=-1, max_task_retries=0)(ReplayShard)
@@ -182,6 +185,8 @@ class _Run:
             if hasattr(self, "learner"):
                 self.learner.close()
             self._kill_remote()
+            if self.evaluation is not None:
+                self.evaluation.close()
             raise
 
     # ---------------------------------------------------------------- the run
@@ -227,6 +232,8 @@ class _Run:
         outlive it otherwise)."""
         self.learner.close()
         self._kill_remote()
+        if self.evaluation is not None:
+            self.evaluation.close()
 
     def _kill_remote(self) -> None:
         for handle in [slot.handle for slot in self.actors] + self.shards:
@@ -315,6 +322,9 @@ class _Run:
             self.display.show(record, self.folder.returns)
             if self.on_episode is not None:
                 self.on_episode(record)
+            if self.evaluation is not None and self.evaluation.due(
+                    self.total_steps, ending=self.episodes_done == self.config.episodes):
+                self.evaluation.run(self.agent.act, self.episodes_done, self.total_steps)
             if self.episodes_done % self.config.checkpoint_every == 0 and self.episodes_done < stop_at:
                 self._save_checkpoint()
 
