@@ -48,6 +48,28 @@ def test_a_run_is_scored_by_its_last_tenth_and_its_step_weighted_mean(tmp_path: 
     assert alone.final_return == alone.auc == 7.0
 
 
+def test_runs_with_evaluations_are_scored_by_their_last_one_too(tmp_path: Path) -> None:
+    runs: dict[str, dict[str, dict[int, Path]]] = {"task": {}}
+    for variant, level in (("worse", -100.0), ("better", -10.0)):
+        runs["task"][variant] = {}
+        for seed in range(2):
+            run = write_run(tmp_path / f"{variant}-{seed}", [50, 50], [-500.0, -400.0])  # alike in training
+            (run / "evaluations.csv").write_text("episode,total_steps,mean_return,std_return,min_return,max_return\n"
+                                                 f"1,50,-900.0,0,0,0\n2,100,{level + seed},0,0,0\n")
+            runs["task"][variant][seed] = run
+    assert score_run(runs["task"]["better"][1], 100).evaluation_return == -9.0
+    summary = write_comparison_report(tmp_path, runs, 100, command="pe-ddpg study ...")
+    assert summary["metrics"] == ["final_return", "auc", "evaluation_return"]
+    assert summary["per_task"]["task"]["better"]["evaluation_return"]["value"] == pytest.approx(-9.5)
+    assert summary["against_baseline"]["evaluation_return"]["better"]["task"]["value"] == pytest.approx(90.0)
+    text = (tmp_path / "comparison.md").read_text()
+    assert "## Evaluation return (the last evaluation's mean" in text and "## Against worse: evaluation return" in text
+    # One run without evaluations: the report keeps to the training scores.
+    (runs["task"]["worse"][0] / "evaluations.csv").unlink()
+    assert np.isnan(score_run(runs["task"]["worse"][0], 100).evaluation_return)
+    assert write_comparison_report(tmp_path, runs, 100, command="...")["metrics"] == ["final_return", "auc"]
+
+
 def test_the_interquartile_mean_is_scipys_trimmed_mean() -> None:
     rng = np.random.default_rng(3)
     for shape in [(5, 3), (4, 1), (10, 4), (3, 2)]:

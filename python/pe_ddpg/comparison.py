@@ -3,12 +3,15 @@
 What ``pe-ddpg study`` reports, following the protocol of Agarwal et al. (2021,
 "Deep Reinforcement Learning at the Edge of the Statistical Precipice"):
 
-- each run is scored twice from its episodes.csv: its **final return**, the mean
+- each run is scored from its episodes.csv: its **final return**, the mean
   return of the episodes that end in the last 10% of the run's environment
   steps, and its **area under the learning curve** (AUC), the mean return over
   the whole run with each episode weighted by its steps (the area under return
   against steps, divided by the steps); the last episode, which the step budget
   cuts short, is left out of both, since its return covers part of an episode;
+  where every run has evaluation episodes (``--set eval_every=N``), a third
+  score, the **evaluation return**: the mean return of the run's last
+  evaluation (deterministic policy, no noise, at the end of the run);
 - per task and variant: the mean over seeds with a 95% percentile bootstrap
   interval over seeds (10,000 resamples);
 - across tasks: scores are min-max normalized per task over every run of that
@@ -52,6 +55,12 @@ __all__ = ["RunScores", "interquartile_mean", "probability_of_improvement", "sco
 FINAL_FRACTION = 0.1
 BOOTSTRAP_SAMPLES = 10_000
 CURVE_POINTS = 50
+# The scores a report gives, with their headings in the tables and after "Against <baseline>:". The evaluation
+# return is given where every run of the study has evaluations (eval_every set).
+METRICS = {"final_return": ("Final return (episodes ending in the last 10% of steps)", "final return"),
+           "auc": ("Area under the learning curve (step-weighted mean return)", "area under the curve"),
+           "evaluation_return": ("Evaluation return (the last evaluation's mean over its episodes, no exploration "
+                                 "noise)", "evaluation return")}
 
 
 @dataclass(frozen=True)
@@ -62,6 +71,8 @@ class RunScores:
     auc: float
     curve: np.ndarray
     """The return of the latest finished episode at each of CURVE_POINTS evenly spaced steps (nan before the first)."""
+    evaluation_return: float = math.nan
+    """The mean return of the run's last evaluation (evaluations.csv; at the run's end), nan without one."""
 
 
 def score_run(path: Path, budget_steps: int) -> RunScores:
@@ -85,7 +96,13 @@ def score_run(path: Path, budget_steps: int) -> RunScores:
     grid = np.linspace(budget_steps / CURVE_POINTS, budget_steps, CURVE_POINTS)
     latest = np.searchsorted(ends, grid, side="right") - 1
     curve = np.where(latest >= 0, returns[np.maximum(latest, 0)], math.nan)
-    return RunScores(float(final.mean()), float(np.dot(lengths, returns) / lengths.sum()), curve)
+    evaluations = path / "evaluations.csv"
+    evaluation = math.nan
+    if evaluations.exists():
+        with evaluations.open(newline="") as handle:
+            last = list(csv.DictReader(handle))[-1:]
+        evaluation = float(last[0]["mean_return"]) if last else math.nan
+    return RunScores(float(final.mean()), float(np.dot(lengths, returns) / lengths.sum()), curve, evaluation)
 
 
 def interquartile_mean(scores: np.ndarray) -> np.ndarray:
@@ -153,19 +170,22 @@ def write_comparison_report(root: Path, runs: Mapping[str, Mapping[str, Mapping[
     tasks = list(scores)
     if not tasks:
         raise ValueError("no run to report: every task's and variant's run mapping is empty")
+    every_run = [run for by_variant in scores.values() for by_seed in by_variant.values() for run in by_seed.values()]
+    metrics = [metric for metric in METRICS
+               if metric != "evaluation_return" or all(math.isfinite(run.evaluation_return) for run in every_run)]
     per_task: dict[str, Any] = {}
     for task, by_variant in scores.items():
         per_task[task] = {}
         for variant, by_seed in by_variant.items():
             entry: dict[str, Any] = {"seeds": sorted(by_seed)}
-            for metric in ("final_return", "auc"):
+            for metric in metrics:
                 values = np.array([getattr(run, metric) for run in by_seed.values()])[:, None]
                 entry[metric] = {"value": float(values.mean()),
                                  "ci95": bootstrap_interval(values, _mean_over_seeds, rng)}
             per_task[task][variant] = entry
 
     across: dict[str, Any] = {}
-    for metric in ("final_return", "auc"):
+    for metric in metrics:
         normalized = _normalized(scores, metric)
         across[metric] = {}
         for variant in variants:
@@ -179,7 +199,7 @@ def write_comparison_report(root: Path, runs: Mapping[str, Mapping[str, Mapping[
                 "seeds_per_task": seeds}
 
     baseline = variants[0]
-    against: dict[str, Any] = {metric: {} for metric in ("final_return", "auc")}
+    against: dict[str, Any] = {metric: {} for metric in metrics}
     for metric in against:
         for variant in variants[1:]:
             versus: dict[str, Any] = {}
@@ -199,7 +219,7 @@ def write_comparison_report(root: Path, runs: Mapping[str, Mapping[str, Mapping[
             against[metric][variant] = versus
 
     summary = {"command": command, "budget_steps": budget_steps, "missing_runs": list(missing),
-               "per_task": per_task, "across_tasks": across,
+               "metrics": metrics, "per_task": per_task, "across_tasks": across,
                "baseline": baseline, "against_baseline": against,
                "protocol": "final return: mean of episodes ending in the last 10% of steps; auc: step-weighted mean "
                            "return; 95% bootstrap over seeds; across tasks: IQM of per-task min-max normalized "
@@ -268,8 +288,7 @@ def _markdown(title: str, summary: Mapping[str, Any], tasks: list[str], variants
         counts = entry["seeds_per_task"] if isinstance(entry["seeds_per_task"], list) else [entry["seeds_per_task"]]
         note = f" (k = {' vs '.join(str(k) for k in counts)})" if missing and max(counts) > 1 else ""
         return _cell(entry, max(counts), key) + note
-    for metric, heading in (("final_return", "Final return (episodes ending in the last 10% of steps)"),
-                            ("auc", "Area under the learning curve (step-weighted mean return)")):
+    for metric, (heading, _) in ((metric, METRICS[metric]) for metric in summary["metrics"]):
         lines += [f"## {heading}", "", "| variant | " + " | ".join(tasks) + " | IQM of normalized scores |",
                   "| --- |" + " --- |" * (len(tasks) + 1)]
         for variant in variants:
@@ -280,7 +299,7 @@ def _markdown(title: str, summary: Mapping[str, Any], tasks: list[str], variants
             lines.append(f"| {variant} | " + " | ".join(cells) + " |")
         lines.append("")
     baseline = summary["baseline"]
-    for metric, heading in (("final_return", "final return"), ("auc", "area under the curve")):
+    for metric, (_, heading) in ((metric, METRICS[metric]) for metric in summary["metrics"]):
         lines += [f"## Against {baseline}: {heading}", "",
                   f"Per task: the variant's score minus {baseline}'s on the same seed, mean over seeds. Last "
                   f"column: the probability that a run of the variant beats a run of {baseline} on the same task, "
