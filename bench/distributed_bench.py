@@ -31,7 +31,6 @@ import contextlib
 import json
 import logging
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -43,6 +42,9 @@ from typing import Any
 import numpy as np
 
 BENCH = Path(__file__).resolve().parent
+sys.path.insert(0, str(BENCH))  # this folder's modules, when run as a script or loaded by a test
+from machine import describe  # noqa: E402
+
 PARTS = ("hops", "collection", "learner", "learning")
 
 
@@ -65,7 +67,6 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     # The workers make bench/slow_plant.py's environment: they inherit this path from the driver.
     os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(BENCH), os.environ.get("PYTHONPATH")]))
-    sys.path.insert(0, str(BENCH))
     for part in parts:
         started = time.perf_counter()
         result = MEASURE[part](options)
@@ -79,10 +80,7 @@ def main() -> None:
 
 
 def machine() -> str:
-    import torch
-
-    return (f"{os.cpu_count()} CPUs ({platform.processor() or platform.machine()}), Python "
-            f"{platform.python_version()}, torch {torch.__version__}, ray {ray_version()}, {time.strftime('%Y-%m-%d')}")
+    return describe(f"ray {ray_version()}")
 
 
 def ray_version() -> str:

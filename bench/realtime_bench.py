@@ -27,8 +27,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
-import platform
 import shutil
 import statistics
 import sys
@@ -37,6 +35,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # this folder's modules, however it is loaded
+from machine import describe
 
 PARTS = ("bars", "compare")
 RATES = (20, 100)
@@ -69,13 +70,6 @@ def main() -> None:
     summary = summarize(out)
     (out / "realtime.md").write_text(summary)
     print(summary)
-
-
-def machine() -> str:
-    import torch
-
-    return (f"{os.cpu_count()} CPUs ({platform.processor() or platform.machine()}), Python "
-            f"{platform.python_version()}, torch {torch.__version__}, {time.strftime('%Y-%m-%d')}")
 
 
 def plant_config(hz: float, episodes: int, quick: bool, **changes: Any) -> Any:
@@ -150,7 +144,7 @@ def measure_bars(options: argparse.Namespace) -> dict[str, Any]:
     medians = {key: statistics.median(round_[key] for round_ in rounds) for key in rounds[0]}
     medians["updates_ratio"] = statistics.median(round_["updates_per_second"] / round_["alone_updates_per_second"]
                                                  for round_ in rounds)
-    return {"machine": machine(), "episodes": config.episodes, "rounds": rounds, "median": medians,
+    return {"machine": describe(), "episodes": config.episodes, "rounds": rounds, "median": medians,
             "command": "python bench/realtime_bench.py --parts bars" + (" --quick" if options.quick else "")}
 
 
@@ -184,7 +178,7 @@ def measure_compare(options: argparse.Namespace, root: Path) -> dict[str, Any]:
                         print(f"compare: {name}", file=sys.stderr)
                         realtime_run(config, folder)
                     runs[name] = run_summary(folder)
-    return {"machine": machine(), "episodes": episodes, "plant_seconds_per_episode": 10.0, "rates": rates,
+    return {"machine": describe(), "episodes": episodes, "plant_seconds_per_episode": 10.0, "rates": rates,
             "batches": batches, "seeds": seeds, "runs": runs,
             "command": "python bench/realtime_bench.py --parts compare" + (" --quick" if options.quick else "")}
 

@@ -1,0 +1,38 @@
+"""bench/realtime_bench.py runs end to end on a tiny budget and writes its JSON, table and figure (what it measures
+is the benchmark's, not asserted here)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.slow
+def test_the_realtime_bench_runs_both_parts_and_resumes_the_comparison(tmp_path: Path) -> None:
+    command = [sys.executable, str(ROOT / "bench" / "realtime_bench.py"), "--quick", "--rates", "100",
+               "--batches", "64,256", "--out", str(tmp_path)]
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    bars = json.loads((tmp_path / "realtime_bars.json").read_text())
+    assert set(bars["median"]) >= {"p99_error_ms", "late_per_1000", "updates_per_second",
+                                   "alone_updates_per_second", "updates_ratio"}
+    assert bars["median"]["alone_updates_per_second"] > 0
+    compare = json.loads((tmp_path / "realtime_compare.json").read_text())
+    assert sorted(compare["runs"]) == [f"100hz_batch{batch}_{mode}_seed00" for batch in (256, 64)
+                                       for mode in ("async", "sequential")]
+    assert all(len(run["returns"]) == compare["episodes"] for run in compare["runs"].values())
+    table = (tmp_path / "realtime.md").read_text()
+    assert "## 1. The bars" in table and "## 2. Sequential against asynchronous" in table
+    assert table.strip() in proc.stdout and (tmp_path / "realtime_compare.png").stat().st_size > 1000
+    # Finished runs are kept: the comparison again does no run (and says none).
+    stamps = {path: path.stat().st_mtime_ns for path in (tmp_path / "compare").glob("*/episodes.csv")}
+    again = subprocess.run([*command, "--parts", "compare"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "compare: 100hz" not in again.stderr
+    assert {path: path.stat().st_mtime_ns for path in stamps} == stamps
