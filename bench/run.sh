@@ -9,6 +9,7 @@
 #   bash bench/run.sh export [OPTS]   # one action's latency: the agent, TorchScript, ONNX Runtime (under a minute)
 #   bash bench/run.sh sb3 [OPTS]      # pe_ddpg.sb3 in Stable-Baselines3 (about 30 minutes; not part of "all")
 #   bash bench/run.sh distributed [OPTS]  # Ape-X on Ray (issue 10; about 20 minutes; not part of "all")
+#   bash bench/run.sh soak [OPTS]         # Ape-X under faults on a 3-node local cluster (issue 25; 30 minutes)
 #   bash bench/run.sh realtime [OPTS]     # real-time control (issue 24): the bars (5 minutes) and the comparison
 #                                         # (about 2.5 hours, resumable); on an idle machine; not part of "all"
 #
@@ -20,7 +21,7 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 suite=all
 case "${1:-}" in
-  replay | training | export | sb3 | distributed | realtime | all) suite=$1; shift ;;
+  replay | training | export | sb3 | distributed | realtime | soak | all) suite=$1; shift ;;
 esac
 
 VENV=${VENV:-.venv-bench}
@@ -55,6 +56,9 @@ if [[ $suite == sb3 ]]; then
 fi
 if [[ $suite == distributed ]]; then
   "$PY" bench/distributed_bench.py "$@"
+fi
+if [[ $suite == soak ]]; then
+  "$PY" bench/soak.py "$@"
 fi
 if [[ $suite == realtime ]]; then
   "$PY" bench/realtime_bench.py "$@"

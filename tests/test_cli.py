@@ -516,6 +516,8 @@ def test_sigterm_ends_a_studys_workers_too_and_its_runs_resume(tmp_path: Path, w
             left = {pid: line for pid, line in left.items() if alive(pid)}
         assert left == {}
     assert all(0 < steps_recorded(run) < 2000 for run in runs)
+    if not whole_group:
+        return  # the same checkpoints either way: resuming from them is shown once, after the harder stop
     done = subprocess.run(command, capture_output=True, text=True, check=False, timeout=300)
     assert done.returncode == 0, done.stderr
     assert [steps_recorded(run) for run in runs] == [2000, 2000]

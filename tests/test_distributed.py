@@ -80,8 +80,7 @@ def _filled_shards(config: Config, sizes: list[int], rng: np.random.Generator) -
     Transition j has obs[0] = j, so where a sampled row came from is known; priorities span six decades.
     """
     shard_class = ray.remote(ReplayShard)
-    handles = [shard_class.remote(k, config, 3, 1, k) for k in range(len(sizes))]
-    ray.get([handle.start.remote(None) for handle in handles], timeout=60)
+    handles = [shard_class.remote(k, config, 3, 1, k) for k in range(len(sizes))]  # kept until the replay starts them
     single = PrioritizedReplayBuffer(sum(sizes), 3, 1, alpha=config.alpha, eps=config.priority_eps, seed=0) \
         if config.prioritized else None
     first = 0
@@ -287,6 +286,12 @@ def test_a_killed_shard_is_reported_and_comes_back_from_the_last_checkpoint(
     before = {row.tobytes() for row in saved.buffers[shard]._export_state()["rows"][:, :-2]}
     after = {row.tobytes() for row in final.buffers[shard]._export_state()["rows"][:, :-2]}
     assert before < after
+    # What the shard had taken since that checkpoint is counted lost, as the run said, and every other
+    # transition inserted is in the final checkpoint (nothing overwritten: the buffers are far from full).
+    back = next(m for m in later if m.startswith(f"replay shard {shard} is back, with "))
+    lost = int(back.split("; the ")[1].split()[0])
+    assert final.counters["lost"] == lost
+    assert final.counters["inserts"] == sum(len(buffer) for buffer in final.buffers) + lost
 
 
 @pytest.mark.slow
@@ -329,15 +334,19 @@ def test_resume_brings_back_every_stored_transition(tmp_path: Path) -> None:
     first = read_checkpoint(latest_checkpoint(tmp_path / "run" / "checkpoints"))  # type: ignore[arg-type]
     assert first.path.name == "episode-000004"
     before = [{row.tobytes() for row in buffer._export_state()["rows"][:, :-2]} for buffer in first.buffers]
-    # Transitions on their way when the checkpoint is taken are in the shards before their report reaches the
-    # counters (docs/distributed.md): never fewer stored than counted.
-    assert sum(len(rows_) for rows_ in before) >= first.counters["inserts"] > 0
+    # The driver waits for its inserts before a checkpoint: the shards hold exactly what the counters say.
+    assert sum(len(rows_) for rows_ in before) == first.counters["inserts"] > 0
+    assert first.counters["lost"] == 0 and [first.counters[f"shard{k}_added"] for k in range(2)] == \
+        [len(rows_) for rows_ in before]
     result = train(config, out=tmp_path / "run", progress=False, resume=True)
     assert len(result.episodes) == 10 and result.metrics["inserts"] > first.counters["inserts"]
     final = read_checkpoint(latest_checkpoint(tmp_path / "run" / "checkpoints"))  # type: ignore[arg-type]
     after = [{row.tobytes() for row in buffer._export_state()["rows"][:, :-2]} for buffer in final.buffers]
     for shard_before, shard_after in zip(before, after, strict=True):
         assert shard_before <= shard_after  # nothing lost: the buffers are far from full
+    # The ledger goes on from the checkpoint's: every transition inserted in both parts is stored.
+    assert result.metrics["inserts"] == result.metrics["stored"] == sum(map(len, after))
+    assert result.metrics["overwritten"] == result.metrics["lost"] == 0
     assert final.counters["updates"] > first.counters["updates"]
     assert [int(r["episode"]) for r in rows(tmp_path / "run")] == list(range(1, 11))
     assert len(load_buffer(final.path / "buffer-shard00.bin")) == len(final.buffers[0])
@@ -346,7 +355,7 @@ def test_resume_brings_back_every_stored_transition(tmp_path: Path) -> None:
 # ---------------------------------------------------------------- joining a cluster
 
 @pytest.mark.slow
-def test_train_reproduce_and_study_join_a_running_cluster_by_its_address(tmp_path: Path) -> None:
+def test_train_and_reproduce_join_a_running_cluster_by_its_address(tmp_path: Path) -> None:
     address = ray.get_runtime_context().gcs_address  # this module's cluster, on 127.0.0.1
     assert address.startswith("127.0.0.1:")
     common = ["--set", "max_episode_steps=20", "--set", "hidden_sizes=8,8", "--set", "learning_starts=10",
@@ -368,12 +377,6 @@ def test_train_reproduce_and_study_join_a_running_cluster_by_its_address(tmp_pat
     for run in (tmp_path / "study" / "runs").iterdir():
         assert [int(r["episode"]) for r in rows(run)] == [1, 2, 3, 4]
     assert (tmp_path / "study" / "tables.md").stat().st_size > 0
-    compare = subprocess.run(
-        [sys.executable, "-m", "pe_ddpg", "study", "--out", str(tmp_path / "compare"), "--tasks", "Pendulum-v1",
-         "--algos", "td3,pe-td3", "--seeds", "1", "--steps", "60", "--ray-address", address, "--preset", "default",
-         *common], capture_output=True, text=True, check=False, timeout=300)
-    assert compare.returncode == 0, compare.stderr
-    assert [int(r["total_steps"]) for r in rows(tmp_path / "compare" / "runs" / "Pendulum-v1__td3__seed00")] == \
-        [20, 40, 60]
+    # (study --ray-address, on the three-node cluster: test_distributed_cluster.py)
     # The runs and actors of those drivers are gone; this module's cluster serves on.
     assert ray.util.list_named_actors() == []

@@ -20,7 +20,8 @@ from pe_ddpg.checkpoint import latest_checkpoint, read_checkpoint
 from pe_ddpg.distributed import init_ray
 from pe_ddpg.distributed.actor import actor_sigma
 from pe_ddpg.distributed.rate_limiter import SampleToInsertRatio
-from pe_ddpg.distributed.shard import shard_capacity
+from pe_ddpg.distributed.routing import Accounts, RemoteCalls, TransitionLedger
+from pe_ddpg.distributed.shard import ShardStatus, shard_capacity
 from processes import alive, child_process, descendants
 from test_cli import TINY, one_line_error, run_cli
 
@@ -71,6 +72,42 @@ def test_the_learner_may_draw_as_many_batches_as_fit_and_agrees_with_can_sample(
         for pending in (0, 100, 300):
             allowed = limiter.batches_allowed(64, pending, most=50)
             assert allowed == sum(limiter.can_sample(pending + k * 64) for k in range(50))
+
+
+def _status(incarnation: str, size: int, added: int, restored: int = 0) -> ShardStatus:
+    return ShardStatus(0, incarnation, True, size, float(size), 1.0, added, restored)
+
+
+def test_the_ledger_counts_what_a_dead_shard_had_taken_since_its_checkpoint_as_lost() -> None:
+    ledger = TransitionLedger(shards=1)
+    assert ledger.started(0, "a", restored=0) == 0
+    ledger.acknowledged(0, "a", 300)  # a checkpoint holds these 300 (added = 300) ...
+    ledger.acknowledged(0, "a", 120)  # ... and these 120 came after it
+    # Restarted before the driver knew: the new incarnation took 50 before it was given its checkpoint back.
+    ledger.acknowledged(0, "b", 50)
+    assert ledger.lost() == 0  # nothing is lost until the successor has started
+    assert ledger.started(0, "b", restored=300) == 120 and ledger.lost() == 120
+    ledger.acknowledged(0, "b", 30)
+    # The shard's own count: its checkpoint's 300, the 50 early ones and 30 more; a capacity of 350 overwrote 30.
+    accounts = ledger.accounts([_status("b", size=350, added=380, restored=300)])
+    assert accounts == Accounts(inserted=500, stored=350, overwritten=30, lost=120) and accounts.balanced
+    # A shard that dropped a chunk, or a checkpoint restored twice, shows: the books do not balance.
+    assert not ledger.accounts([_status("b", size=350, added=350, restored=300)]).balanced
+    # Lost twice in a row, and a resumed run's earlier losses carried on.
+    resumed = TransitionLedger(shards=1, inserted=500, lost_before=120)
+    resumed.started(0, "c", restored=380)
+    resumed.acknowledged(0, "c", 20)
+    assert resumed.started(0, "d", restored=380) == 20 and resumed.started(0, "e", restored=380) == 0
+    assert resumed.lost() == 140 and resumed.inserted == 520
+
+
+def test_remote_calls_are_counted_by_kind_and_outcome() -> None:
+    calls = RemoteCalls()
+    calls.count("failed", "insert")
+    calls.count("retried", "insert")
+    calls.count("failed", "rollout", 3)
+    assert calls.counts == {"insert_failed": 1, "insert_retried": 1, "rollout_failed": 3}
+    assert calls.total("failed") == 4 and calls.total("timed_out") == 0
 
 
 def test_free_actors_far_ahead_of_the_learner_count_as_outrunning_it() -> None:
@@ -247,8 +284,8 @@ def test_a_stop_writes_a_checkpoint_and_leaves_no_ray_process_running(
     assert checkpoint is not None
     saved = read_checkpoint(checkpoint)
     assert saved.episodes_done == _episodes(run) >= 5
-    # Chunks still on their way when Ctrl-C came are stored too, beyond what the driver had counted.
-    assert len(saved.buffers) == 2 and sum(len(b) for b in saved.buffers) >= saved.counters["inserts"] > 0
+    # Inserts on their way when the stop came are waited for: the shards hold exactly what the checkpoint counts.
+    assert len(saved.buffers) == 2 and sum(len(b) for b in saved.buffers) == saved.counters["inserts"] > 0
     if code != 130:
         return  # the same checkpoint either way: resuming from it is shown once, after Ctrl-C (a Ray start saved)
     done = subprocess.run([sys.executable, "-m", "pe_ddpg", "train", "--episodes", str(saved.episodes_done + 2),
@@ -256,6 +293,8 @@ def test_a_stop_writes_a_checkpoint_and_leaves_no_ray_process_running(
                           timeout=180)
     assert done.returncode == 0 and f"{saved.episodes_done + 2} episodes" in done.stdout, done.stderr
     assert "samples per inserted transition" in done.stdout
+    inserted, stored = (int(done.stdout.split(word)[0].split()[-1]) for word in (" inserted = ", " stored + "))
+    assert inserted == stored > saved.counters["inserts"]  # the ledger goes on from the checkpoint's
 
 
 def _episodes(run: Path) -> int:

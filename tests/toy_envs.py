@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 from typing import Any
 
 import gymnasium as gym
@@ -30,6 +31,21 @@ class Target(gym.Env[np.ndarray, np.ndarray]):
 
 
 gym.register("PeDdpgTest/Target-v0", entry_point=Target, max_episode_steps=25)
+
+
+class SlowStart(Target):
+    """Target whose making takes ``seconds`` inside a Ray actor (at once elsewhere): an actor slow to start, as on
+    a busy node."""
+
+    def __init__(self, seconds: float = 20.0) -> None:
+        super().__init__()
+        import ray
+
+        if ray.is_initialized() and ray.get_runtime_context().get_actor_id() is not None:
+            time.sleep(seconds)
+
+
+gym.register("PeDdpgTest/SlowStart-v0", entry_point=SlowStart, max_episode_steps=25)
 
 
 class Count(gym.Env[np.ndarray, np.ndarray]):

@@ -148,8 +148,15 @@ def _train(options: argparse.Namespace) -> int:
               f"{timing['late_per_1000']:.2f} late steps per 1000; learner {timing['updates_per_second']:.1f} "
               f"updates/s from its first ({config.realtime_learner})")
     elif result.metrics:
-        print(f"learner: {result.metrics['updates']:.0f} updates, {result.metrics['samples_per_insert']:.1f} "
-              f"samples per inserted transition (target {result.metrics['target_samples_per_insert']:g})")
+        metrics = result.metrics
+        print(f"learner: {metrics['updates']:.0f} updates, {metrics['samples_per_insert']:.1f} "
+              f"samples per inserted transition (target {metrics['target_samples_per_insert']:g})")
+        if "stored" in metrics:
+            failed = {key[len("calls_"):]: value for key, value in metrics.items() if key.startswith("calls_")}
+            print(f"transitions: {metrics['inserts']:.0f} inserted = {metrics['stored']:.0f} stored + "
+                  f"{metrics['overwritten']:.0f} overwritten + {metrics['lost']:.0f} lost with a shard"
+                  + ("; remote calls " + ", ".join(f"{key.replace('_', ' ')} {value:.0f}"
+                                                   for key, value in sorted(failed.items())) if failed else ""))
     print(f"results in {result.run_dir}/ (episodes.csv, config.json, checkpoints/)")
     return 0
 

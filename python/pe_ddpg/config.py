@@ -43,7 +43,8 @@ TD3_SETTINGS = ("policy_delay", "target_noise", "target_noise_clip")
 REALTIME_SETTINGS = ("realtime_learner",)
 # Settings that only a distributed run (actors set) reads.
 DISTRIBUTED_SETTINGS = ("shards", "ray_address", "weight_sync_every", "chunk_size", "samples_per_insert",
-                        "ratio_tolerance", "learner_prefetch", "actor_noise_spread", "remote_timeout")
+                        "ratio_tolerance", "learner_prefetch", "actor_noise_spread", "remote_timeout",
+                        "startup_timeout")
 
 
 class ConfigError(ValueError):
@@ -227,8 +228,8 @@ class Config:
     """With actors: learner updates between copies of the networks to the actors (one object-store put, N gets)."""
 
     chunk_size: int = 50
-    """With actors: transitions an actor collects before it sends them, with their initial priorities, to a shard in
-    one call."""
+    """With actors: environment steps an actor takes per rollout call; their transitions, with their initial
+    priorities, go to a shard in one insert (the driver hands them on)."""
 
     samples_per_insert: float | None = None
     """With actors: transitions the learner samples per transition inserted, as Reverb's SampleToInsertRatio (the
@@ -255,6 +256,11 @@ class Config:
 
     remote_timeout: float = 60.0
     """With actors: seconds a call to a Ray actor may take before it counts as failed (no call waits longer)."""
+
+    startup_timeout: float = 300.0
+    """With actors: seconds the run's shards and actors may take to start (placed on a node, their process started,
+    their constructor run) before the run gives up, saying which were not placed and which were still starting.
+    On a busy cluster whose workers run at Ray's nice 15, starting can take minutes (docs/distributed.md)."""
 
     def __post_init__(self) -> None:
         for setting in dataclasses.fields(self):
@@ -316,7 +322,7 @@ class Config:
                               "learner beside it in this process; drop --actors or --realtime")
 
     def _check_distributed(self) -> None:
-        for name in ("shards", "weight_sync_every", "chunk_size", "remote_timeout"):
+        for name in ("shards", "weight_sync_every", "chunk_size", "remote_timeout", "startup_timeout"):
             _check_positive(name, getattr(self, name))
         if self.learner_prefetch < 0:
             raise ConfigError(f"learner_prefetch must be >= 0, got {self.learner_prefetch}")

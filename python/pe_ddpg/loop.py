@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
@@ -35,14 +34,14 @@ from .noise import ExplorationNoise
 from .nstep import NStepReturns
 from .progress import RunProgress, progress_style
 from .realtime import RealTime
-from .run_folder import RunFolder, TrainResult, default_run_path, require_resumable
+from .run_folder import EpisodeCallback, RunFolder, TrainResult, default_run_path, require_resumable
 from .stats import BetaSchedule, episode_record
 
 __all__ = ["train_in_process"]
 
 
 def train_in_process(config: Config, *, out: str | Path | None, resume: bool, progress: bool | None,
-                      stop_after: int | None, on_episode: Callable[[dict[str, float]], None] | None) -> TrainResult:
+                      stop_after: int | None, on_episode: EpisodeCallback | None) -> TrainResult:
     """pe_ddpg.train's single-process loop (see :func:`pe_ddpg.train` for the arguments)."""
     env: gym.Env = make_env(config)
     evaluation: PeriodicEvaluation | None = None
@@ -139,8 +138,8 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
                     record.update(realtime_record(env.timing.summary(since=steps_before), stats.updates / seconds))
                 run.append_episode(record)
                 display.show(record, run.returns)
-                if on_episode is not None:
-                    on_episode(record)
+                if on_episode is not None and on_episode(record) is False:
+                    stop_at = episodes_done
                 ending = episodes_done == episode_budget or steps_spent()
                 evaluating = evaluation is not None and evaluation.due(total_steps, ending=ending)
                 checkpointing = episodes_done % config.checkpoint_every == 0 or episodes_done == stop_at or ending

@@ -11,6 +11,7 @@ import os
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
@@ -25,9 +26,22 @@ if TYPE_CHECKING:
 
 _log = logging.getLogger("pe_ddpg")
 
-__all__ = ["DISTRIBUTED_COLUMNS", "EPISODE_COLUMNS", "EVALUATION_COLUMNS", "REALTIME_COLUMNS", "RESUMABLE_CHANGES",
-           "RunFolder", "TrainResult", "default_run_path", "episode_columns", "require_folder_path",
-           "require_resumable", "resume_refusal", "saved_config"]
+__all__ = [
+    "DISTRIBUTED_COLUMNS",
+    "EPISODE_COLUMNS",
+    "EVALUATION_COLUMNS",
+    "REALTIME_COLUMNS",
+    "RESUMABLE_CHANGES",
+    "EpisodeCallback",
+    "RunFolder",
+    "TrainResult",
+    "default_run_path",
+    "episode_columns",
+    "require_folder_path",
+    "require_resumable",
+    "resume_refusal",
+    "saved_config",
+]
 
 EPISODE_COLUMNS = ("episode", "return", "steps", "total_steps", "wall_seconds", "td_abs_sum", "td_abs_std",
                    "critic_loss", "actor_loss", "beta")
@@ -49,7 +63,11 @@ EVALUATION_COLUMNS = ("episode", "total_steps", "mean_return", "std_return", "mi
 # it computes, not what it has computed up to the checkpoint.
 RESUMABLE_CHANGES = frozenset({"episodes", "steps", *OUTPUT_SETTINGS, "device", "actors", "ray_address",
                                "weight_sync_every", "chunk_size", "ratio_tolerance", "learner_prefetch",
-                               "remote_timeout"})
+                               "remote_timeout", "startup_timeout"})
+
+
+EpisodeCallback = Callable[[dict[str, float]], "bool | None"]
+"""``on_episode`` of pe_ddpg.train: called with each episode's row; False ends the run there."""
 
 
 @dataclass

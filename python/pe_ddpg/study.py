@@ -302,8 +302,9 @@ def _run_on_ray(pending: list[RunSpec], root: Path, address: str, done: dict[str
                      configure_logging=False)
         except (ConnectionError, ValueError, RuntimeError) as error:
             raise ConfigError(f"cannot connect to the Ray cluster at {address!r}: {error}") from None
-    # One CPU each, as a local worker; retried (resuming) if its worker or node dies.
-    task = ray.remote(num_cpus=1, max_retries=3)(_run_task)
+    # One CPU each, as a local worker; retried (resuming) if its worker or node dies; spread over the nodes
+    # (Ray's default fills one node first), so that a node lost takes as few runs as it can.
+    task = ray.remote(num_cpus=1, max_retries=3, scheduling_strategy="SPREAD")(_run_task)
     running = {task.remote(spec, str(run_path(root, spec.name))): spec for spec in pending}
     failures: list[str] = []
     try:

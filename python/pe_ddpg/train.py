@@ -7,20 +7,19 @@ and the checkpoints; neither imports it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
 
 from .agent import torch_settings
 from .config import Config
 from .loop import train_in_process
-from .run_folder import TrainResult
+from .run_folder import EpisodeCallback, TrainResult
 
 __all__ = ["train"]
 
 
 def train(config: Config | None = None, *, out: str | Path | None = None, resume: bool = False,
           progress: bool | None = None, stop_after: int | None = None,
-          on_episode: Callable[[dict[str, float]], None] | None = None) -> TrainResult:
+          on_episode: EpisodeCallback | None = None) -> TrainResult:
     """Train DDPG or PE-DDPG as ``config`` says; return the agent and the per-episode records.
 
     out: the run folder (default ``runs/<env>__<algo>__seed<seed>__<time>``).
@@ -29,7 +28,8 @@ def train(config: Config | None = None, *, out: str | Path | None = None, resume
         terminal (or always, with True), and in a log (None, standard error not a terminal) a plain line every
         10 episodes or 30 seconds, whichever comes later.
     stop_after: stop, with a checkpoint, after this many episodes of this call.
-    on_episode: called with each episode's record (the row of episodes.csv) as it ends.
+    on_episode: called with each episode's record (the row of episodes.csv) as it ends; returning False ends the
+        run there, with a checkpoint, as ``stop_after`` does (SB3's callbacks have the same rule).
     """
     config = config or Config()
     with torch_settings(config.torch_threads, config.flush_denormals):

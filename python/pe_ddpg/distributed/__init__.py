@@ -4,7 +4,10 @@
 - :mod:`.shard`: a replay shard (one of the engine's buffers);
 - :mod:`.learner`: exact prioritized sampling over all shards, prefetching, priority updates;
 - :mod:`.rate_limiter`: samples per inserted transition, as Reverb's SampleToInsertRatio;
-- :mod:`.run`: the driver that ``pe_ddpg.train`` hands a config with ``actors`` to.
+- :mod:`.routing`: the driver's inserts of the actors' chunks, and the ledger of every transition;
+- :mod:`.startup`: waiting for actors and shards to be placed and started;
+- :mod:`.run`: the driver that ``pe_ddpg.train`` hands a config with ``actors`` to;
+- :mod:`.local_cluster`: a cluster of several Ray nodes on one machine, to see what a run survives.
 
 Ray is an optional dependency (``pip install 'pe-ddpg[ray]'``): importing this
 package does not need it, :func:`import_ray` says what is missing.

@@ -1,12 +1,13 @@
-"""A rollout actor: its own environment and exploration noise, a copy of the networks, chunks sent to the shards.
+"""A rollout actor: its own environment and exploration noise, a copy of the networks, chunks handed to the driver.
 
 Each call to :meth:`RolloutActor.rollout` steps the environment ``chunk_size``
-times (an episode goes on across calls), computes the chunk's initial
+times (an episode goes on across calls) and computes the chunk's initial
 priorities with the actor's copy of the critic (Ape-X: new transitions enter
-the replay with their own TD error, not the maximum), and sends the chunk to a
-shard in one call, the shards taken in turn. A chunk that no shard takes (all
-of them down or slow) is kept and sent with the next one, so nothing collected
-is lost while the actor lives.
+the replay with their own TD error, not the maximum). The chunk is the call's
+second return value: the driver passes it on to a shard by reference
+(:mod:`.routing`), so the data goes from the actor to the shard (through
+the driver only when it is small enough for Ray to inline it) while the
+driver learns of every insert, which is how it accounts for every transition.
 
 Exploration: Ape-X gives each of its N actors a different epsilon,
 0.4 ** (1 + 7 i / (N - 1)). For Gaussian or Ornstein-Uhlenbeck noise the same
@@ -25,15 +26,14 @@ from typing import Any
 import numpy as np
 import ray
 import torch
-from ray.actor import ActorHandle
-from ray.exceptions import GetTimeoutError, RayActorError
+from ray.exceptions import GetTimeoutError
 
 from ..agent import Agent
 from ..config import Config
 from ..envs import episode_step_limit, flat_sizes, make_env
 from ..noise import ExplorationNoise
 from ..nstep import NStepReturns, Transition
-from .shard import Chunk, ReplayShard
+from .shard import Chunk
 
 __all__ = ["ACTOR_STREAM", "Episode", "RolloutActor", "RolloutReport", "Weights", "actor_sigma"]
 
@@ -76,13 +76,11 @@ class RolloutReport:
     incarnation: str
     """Drawn when this actor process started: a restarted actor reports a new one."""
     steps: int
-    inserted: int
-    """Transitions that reached a shard during this call (chunks held back from earlier calls included)."""
-    unsent: int
-    """Transitions still held back because no shard took them."""
+    transitions: int
+    """Transitions in the call's chunk (fewer than steps with n-step returns at an episode's start; 0: no chunk)."""
     episodes: list[Episode]
-    failed_shards: list[tuple[int, str]]
-    """The shards that refused a chunk, and why."""
+    weight_timeouts: int
+    """Fetches of newer weights that timed out during this call (the actor acted with the ones it had)."""
     rng_states: dict[str, Any]
     """The environment's, the noise's and the random actions' RNG states after this call (for checkpoints)."""
 
@@ -90,14 +88,11 @@ class RolloutReport:
 class RolloutActor:
     """One Ape-X actor (run as a Ray actor; plain Python here)."""
 
-    def __init__(self, index: int, config: Config, shard_names: list[str], rng_states: dict[str, Any] | None) -> None:
+    def __init__(self, index: int, config: Config, rng_states: dict[str, Any] | None) -> None:
         torch.set_num_threads(config.torch_threads)
         torch.set_flush_denormal(config.flush_denormals)
         self.index = index
         self.config = config
-        # Looked up by name: handles among an actor's arguments would go through the object store, from which Ray
-        # could not always bring them back for a restart (ray-project/ray#53727).
-        self.shards: list[ActorHandle[ReplayShard]] = [ray.get_actor(name) for name in shard_names]
         self.incarnation = uuid.uuid4().hex
         self.env = make_env(config)
         self.step_limit = episode_step_limit(self.env, config)
@@ -116,14 +111,13 @@ class RolloutActor:
             self.noise.load_state_dict(rng_states["noise"])
             self.random_actions.bit_generator.state = rng_states["random_actions"]
             self.env.unwrapped.np_random.bit_generator.state = rng_states["env"]
-        self.next_shard = index % len(self.shards)
-        self.unsent: list[Chunk] = []
         self.obs: np.ndarray | None = None
         self.episode_return, self.episode_steps, self.episode_started = 0.0, 0, 0.0
 
-    def rollout(self, weights: Weights, random_actions: bool) -> RolloutReport:
-        """Step chunk_size times (uniformly random actions if ``random_actions``), then send the chunk."""
-        self._refresh(weights)
+    def rollout(self, weights: Weights, random_actions: bool) -> tuple[RolloutReport, Chunk | None]:
+        """Step chunk_size times (uniformly random actions if ``random_actions``): the report and the chunk (None
+        when no transition completed). Called with ``num_returns=2``."""
+        weight_timeouts = self._refresh(weights)
         rows: dict[str, list[Any]] = {name: [] for name in Transition._fields}
         episodes = []
         for _ in range(self.config.chunk_size):
@@ -149,42 +143,29 @@ class RolloutActor:
                                         time.perf_counter() - self.episode_started))
                 self.obs = None
         arrays = {name: np.asarray(values, dtype=np.float32) for name, values in rows.items()}
+        chunk = None
         if len(arrays["reward"]):  # with n-step returns the first steps of an episode may complete none yet
             td_errors = self.agent.td_errors(**arrays) if self.config.prioritized else None
-            self.unsent.append(Chunk(**arrays, td_errors=td_errors))
-        inserted, failures = self._send()
-        return RolloutReport(self.index, self.incarnation, self.config.chunk_size, inserted,
-                             sum(len(chunk) for chunk in self.unsent), episodes, failures, self._rng_states())
+            chunk = Chunk(**arrays, td_errors=td_errors)
+        report = RolloutReport(self.index, self.incarnation, self.config.chunk_size, len(arrays["reward"]), episodes,
+                               weight_timeouts, self._rng_states())
+        return report, chunk
 
-    def _refresh(self, weights: Weights) -> None:
+    def _refresh(self, weights: Weights) -> int:
+        """Load ``weights`` if they are newer; how many fetches timed out (0 or 1)."""
         if weights.version <= self.version:
-            return
+            return 0
         try:
             state = ray.get(weights.ref[0], timeout=self.config.remote_timeout)
         except (GetTimeoutError, ray.exceptions.ObjectLostError):
-            return  # act with the weights it has; the next call brings newer ones
+            return 1  # act with the weights it has; the next call brings newer ones
         self.agent.load_network_state_dict(state)
         self.version = weights.version
+        return 0
 
-    def _send(self) -> tuple[int, list[tuple[int, str]]]:
-        """Send the held-back chunks, each to the next shard that takes it; stop when every shard refused one."""
-        inserted, failures = 0, []
-        while self.unsent:
-            chunk = self.unsent[0]
-            for _ in range(len(self.shards)):
-                shard = self.next_shard
-                self.next_shard = (shard + 1) % len(self.shards)
-                try:
-                    ray.get(self.shards[shard].insert.remote(chunk), timeout=self.config.remote_timeout)
-                except (RayActorError, GetTimeoutError) as error:
-                    failures.append((shard, type(error).__name__))
-                    continue
-                inserted += len(chunk)
-                self.unsent.pop(0)
-                break
-            else:
-                break
-        return inserted, failures
+    def node_id(self) -> str:
+        """The Ray node this actor runs on (where placement put it)."""
+        return str(ray.get_runtime_context().get_node_id())
 
     def _rng_states(self) -> dict[str, Any]:
         return {"noise": self.noise.state_dict(), "random_actions": self.random_actions.bit_generator.state,

@@ -14,8 +14,8 @@ learner weighs them all itself. (RLlib's Ape-X draws each batch from a single
 shard, prioritized within that shard only.) A uniform (DDPG) replay does the
 same with i.i.d. targets and the shards' sizes as totals.
 
-The totals are those the shards reported with their last answer. When actors
-insert in between, a shard scales its positions by its current total, so the
+The totals are those the shards reported with their last answer. When chunks
+are inserted in between, a shard scales its positions by its current total, so the
 batch is distributed as one from the shards' contents a moment apart.
 
 Prefetching: the request for the next batch goes out before the update on this
@@ -28,7 +28,8 @@ A shard that fails (an error, or no answer within remote_timeout) is marked
 down, said so on the ``pe_ddpg`` logger, and left out while the others serve.
 It is asked now and then whether it answers again: a slow shard comes back as
 it was; one that Ray restarted (a new incarnation) is given its buffer from the
-run's last checkpoint (or comes back empty when there is none yet).
+run's last checkpoint (or comes back empty when there is none yet), and the
+run's ledger (:mod:`.routing`) counts what it had taken since as lost.
 """
 
 from __future__ import annotations
@@ -49,7 +50,9 @@ from ray.exceptions import GetTimeoutError, RayError, RayTaskError
 from ..agent import Agent, UpdateResult
 from ..config import ConfigError
 from .rate_limiter import SampleToInsertRatio
-from .shard import Buffer, PriorityUpdate, ReplayShard, ShardBatch, ShardStatus
+from .routing import RemoteCalls, TransitionLedger
+from .shard import PriorityUpdate, ReplayShard, SavedShard, ShardBatch, ShardStatus
+from .startup import Starting, wait_until_started
 
 __all__ = ["Learner", "SampledBatch", "ShardedReplay", "importance_weights", "split_positions"]
 
@@ -114,10 +117,14 @@ class _Request:
 
 
 class ShardedReplay:
-    """The learner's view of the replay shards: sampling over all of them, priority updates back, failures."""
+    """The learner's view of the replay shards: sampling over all of them, priority updates back, failures.
+
+    ledger and calls: the run's, where restarts and failed calls are counted (fresh ones by default).
+    """
 
     def __init__(self, handles: Sequence[ActorHandle[ReplayShard]], *, batch_size: int, prioritized: bool,
-                 rng: np.random.Generator, timeout: float, saved_shard: Callable[[int], Buffer | None]) -> None:
+                 rng: np.random.Generator, timeout: float, saved_shard: Callable[[int], SavedShard | None],
+                 ledger: TransitionLedger | None = None, calls: RemoteCalls | None = None) -> None:
         self.handles = list(handles)
         self.batch_size = batch_size
         self.prioritized = prioritized
@@ -125,6 +132,8 @@ class ShardedReplay:
         self.timeout = timeout
         self.saved_shard = saved_shard
         count = len(self.handles)
+        self.ledger = ledger if ledger is not None else TransitionLedger(count)
+        self.calls = calls if calls is not None else RemoteCalls()
         self.status: list[ShardStatus | None] = [None] * count
         self.up = [False] * count
         # Filled by the learner's updates, emptied by its prefetching thread: deques take both at once.
@@ -134,19 +143,23 @@ class ShardedReplay:
         self._starting: dict[int, ray.ObjectRef[ShardStatus]] = {}
         self._refreshing: dict[int, ray.ObjectRef[ShardStatus]] = {}
 
-    def start(self, saved: Sequence[Buffer | None]) -> None:
-        """Give every shard its buffer (a checkpoint's, or None for empty) and wait until all serve."""
-        refs = [handle.start.remote(buffer) for handle, buffer in zip(self.handles, saved, strict=True)]
-        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=self.timeout)
-        for index, ref in enumerate(refs):
-            if ref not in ready:
-                raise ConfigError(f"replay shard {index} did not start within {self.timeout:g} s "
-                                  "(remote_timeout); is the cluster short of CPUs or memory?")
-            try:
-                self.status[index] = ray.get(ref, timeout=self.timeout)
-            except RayError as error:
-                raise ConfigError(f"replay shard {index} did not start: {_reason(error)}") from None
+    def start(self, saved: Sequence[SavedShard | None], limit: float | None = None) -> None:
+        """Give every shard its buffer (a checkpoint's, or None for empty) and wait until all serve, up to ``limit``
+        seconds (default: the timeout) for them to be placed and started (:mod:`.startup`)."""
+        waiting = {f"replay shard {k}": Starting(handle, handle.start.remote(buffer))
+                   for k, (handle, buffer) in enumerate(zip(self.handles, saved, strict=True))}
+        try:
+            answers = wait_until_started(waiting, self.timeout if limit is None else limit)
+        except RayError as error:
+            raise ConfigError(f"a replay shard did not start: {_reason(error)}") from None
+        for index in range(len(self.handles)):
+            status = self.status[index] = answers[f"replay shard {index}"]
+            self.ledger.started(index, status.incarnation, status.restored)
             self.up[index] = True
+
+    def serving(self) -> list[int]:
+        """The shards that serve now."""
+        return [k for k, up in enumerate(self.up) if up]
 
     @property
     def size(self) -> int:
@@ -211,11 +224,13 @@ class ShardedReplay:
             for k, ref in refs.items():
                 if ref not in ready:
                     if isinstance(error, GetTimeoutError):
+                        self.calls.count("timed_out", "sample")
                         self._down(k, f"no answer within {self.timeout:g} s")
                     continue
                 try:
                     ray.get(ref, timeout=0)
                 except RayError as error:
+                    self.calls.count("failed", "sample")
                     self._down(k, _reason(error))
             return None
         for k, answer in answers.items():
@@ -244,6 +259,7 @@ class ShardedReplay:
             try:
                 status: ShardStatus = ray.get(ref, timeout=self.timeout)
             except RayError:
+                self.calls.count("failed", "probe")
                 self._next_probe[k] = now + _PROBE_INTERVAL
                 continue
             if status.started:
@@ -252,31 +268,49 @@ class ShardedReplay:
                 saved = self.saved_shard(k)
                 _log.warning("replay shard %d was restarted; it comes back %s", k,
                              "empty (no checkpoint yet)" if saved is None
-                             else f"with its {len(saved)} transitions of the last checkpoint")
+                             else f"with its {len(saved.buffer)} transitions of the last checkpoint")
                 self._starting[k] = self.handles[k].start.remote(saved)
         for k, ref in list(self._starting.items()):
             if not ray.wait([ref], timeout=0)[0]:
                 continue
             del self._starting[k]
             try:
-                self._back(k, ray.get(ref, timeout=self.timeout), "is back")
+                status = ray.get(ref, timeout=self.timeout)
             except RayError:
+                self.calls.count("failed", "restore")
                 self._next_probe[k] = now + _PROBE_INTERVAL
+                continue
+            lost = self.ledger.started(k, status.incarnation, status.restored)
+            self._back(k, status, "is back", f"; the {lost} it had taken since that checkpoint are lost")
 
-    def snapshots(self) -> list[Buffer | None]:
+    def snapshots(self) -> list[SavedShard | None]:
         """Every serving shard's buffer (None for shards that are down or do not answer in time)."""
         refs = {k: handle.snapshot.remote() for k, handle in enumerate(self.handles) if self.up[k]}
         ready, _ = ray.wait(list(refs.values()), num_returns=len(refs), timeout=self.timeout)
-        buffers: list[Buffer | None] = [None] * len(self.handles)
+        buffers: list[SavedShard | None] = [None] * len(self.handles)
         for k, ref in refs.items():
             if ref in ready:
                 try:
                     buffers[k] = ray.get(ref, timeout=self.timeout)
                 except RayError as error:
+                    self.calls.count("failed", "snapshot")
                     self._down(k, _reason(error))
             else:
+                self.calls.count("timed_out", "snapshot")
                 self._down(k, f"no answer within {self.timeout:g} s")
         return buffers
+
+    def statuses(self) -> list[ShardStatus | None]:
+        """Every shard's status now (None for one that does not answer in time)."""
+        refs = [handle.status.remote() for handle in self.handles]
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=self.timeout)
+        found: list[ShardStatus | None] = []
+        for ref in refs:
+            try:
+                found.append(ray.get(ref, timeout=0) if ref in ready else None)
+            except RayError:
+                found.append(None)
+        return found
 
     def _refresh(self, serving: list[int]) -> None:
         """Ask serving shards how full they are, without waiting: while none held data, no batch asked them."""
@@ -289,6 +323,7 @@ class ShardedReplay:
                 try:
                     status: ShardStatus = ray.get(ref, timeout=self.timeout)
                 except RayError as error:
+                    self.calls.count("failed", "status")
                     self._down(k, _reason(error))
                     continue
                 if status.incarnation == self._status(k).incarnation:
@@ -319,10 +354,10 @@ class ShardedReplay:
         self.up[k] = False
         self._updates[k].clear()
 
-    def _back(self, k: int, status: ShardStatus, how: str) -> None:
+    def _back(self, k: int, status: ShardStatus, how: str, more: str = "") -> None:
         self.status[k] = status
         self.up[k] = True
-        _log.warning("replay shard %d %s, with %d transitions", k, how, status.size)
+        _log.warning("replay shard %d %s, with %d transitions%s", k, how, status.size, more)
 
 
 class Learner:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +24,7 @@ import ray
 import torch
 from ray.actor import ActorHandle
 from ray.exceptions import RayActorError, RayError, RayTaskError
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from ..agent import Agent
 from ..buffers import load_buffer, make_buffer
@@ -32,13 +33,15 @@ from ..config import Config, ConfigError
 from ..envs import episode_step_limit, flat_sizes, make_env
 from ..evaluate import PeriodicEvaluation
 from ..progress import RunProgress, progress_style
-from ..run_folder import RunFolder, TrainResult, default_run_path, require_resumable
+from ..run_folder import EpisodeCallback, RunFolder, TrainResult, default_run_path, require_resumable
 from ..stats import BetaSchedule, UpdateStats, episode_record
 from . import init_ray
 from .actor import RolloutActor, RolloutReport, Weights
 from .learner import Learner, ShardedReplay
 from .rate_limiter import SampleToInsertRatio
-from .shard import Buffer, ReplayShard, shard_buffer, shard_capacity
+from .routing import Accounts, ChunkRouter, RemoteCalls, TransitionLedger
+from .shard import Chunk, ReplayShard, SavedShard, shard_buffer, shard_capacity
+from .startup import Starting, wait_until_started
 
 __all__ = ["train_distributed"]
 
@@ -55,7 +58,7 @@ SHARD_STREAM, LEARNER_STREAM = 2, 3
 
 
 def train_distributed(config: Config, *, out: str | Path | None, resume: bool, progress: bool | None,
-                      stop_after: int | None, on_episode: Callable[[dict[str, float]], None] | None) -> TrainResult:
+                      stop_after: int | None, on_episode: EpisodeCallback | None) -> TrainResult:
     """pe_ddpg.train for ``config.actors`` actors on Ray (see pe_ddpg.train for the arguments)."""
     env = make_env(config)
     try:
@@ -118,12 +121,20 @@ def _cluster(address: str | None) -> Iterator[None]:
 
 
 @dataclass
+class _Rollout:
+    """A rollout call sent to an actor: its chunk's reference, and when it could have started."""
+
+    chunk: ray.ObjectRef[Chunk | None]
+    started: float
+
+
+@dataclass
 class _ActorSlot:
     """The driver's books on one rollout actor."""
 
     handle: ActorHandle[RolloutActor]
-    in_flight: dict[ray.ObjectRef[RolloutReport], float] = field(default_factory=dict)
-    """Rollout calls sent and not yet answered, with when the oldest of them could have started."""
+    in_flight: dict[ray.ObjectRef[RolloutReport], _Rollout] = field(default_factory=dict)
+    """Rollout calls sent and not yet answered, by their report's reference."""
     incarnation: str | None = None
     failing: bool = False
     """A failed call was reported and no later incarnation has answered since (one warning per failure)."""
@@ -146,6 +157,8 @@ class _Run:
         self.episodes_done = checkpoint.episodes_done if checkpoint is not None else 0
         self.total_steps = checkpoint.total_steps if checkpoint is not None else 0
         self.last_checkpoint = checkpoint.path if checkpoint is not None else None
+        self.last_counters = counters
+        self.accounts: Accounts | None = None
         self.limiter = SampleToInsertRatio(
             config.samples_per_insert or config.batch_size / config.replay_period, max(config.learning_starts, 1),
             config.ratio_tolerance, inserts=counters.get("inserts", 0), samples=counters.get("samples", 0))
@@ -154,11 +167,16 @@ class _Run:
             sampling_rng.bit_generator.state = rng_states["learner"]
         # On the driver, between learner steps: the agent is still while it plays.
         self.evaluation = PeriodicEvaluation(config, folder) if config.eval_every is not None else None
-        # Named for a look from outside (ray.util.list_named_actors): <run>/shard<k>, <run>/actor<i>.
+        self.calls = RemoteCalls()
+        self.ledger = TransitionLedger(config.shards, inserted=counters.get("inserts", 0),
+                                       lost_before=counters.get("lost", 0))
+        # Named for a look from outside (ray.util.list_named_actors): <run>/shard<k>, <run>/actor<i>. Spread over
+        # the cluster's nodes, the shards first: a node that is lost takes as few of them as it can.
         token = uuid.uuid4().hex[:8]
+        placements = _spread(config.shards + (config.actors or 0))
         shard_class = ray.remote(max_restarts=-1, max_task_retries=0)(ReplayShard)
-        shard_names = [f"{token}/shard{k}" for k in range(config.shards)]
-        self.shards = [cast(ActorHandle[ReplayShard], shard_class.options(name=shard_names[k]).remote(
+        self.shards = [cast(ActorHandle[ReplayShard], shard_class.options(
+            name=f"{token}/shard{k}", scheduling_strategy=placements[k]).remote(
             k, config, obs_dim, act_dim, int(np.random.SeedSequence(config.seed, spawn_key=(SHARD_STREAM, k))
                                               .generate_state(1, np.uint64)[0])))
             for k in range(config.shards)]
@@ -167,15 +185,19 @@ class _Run:
         # joined, those would outlive it.
         try:
             self.replay = ShardedReplay(self.shards, batch_size=config.batch_size, prioritized=config.prioritized,
-                                        rng=sampling_rng, timeout=config.remote_timeout, saved_shard=self._saved_shard)
-            self.replay.start([shard_buffer(buffer) for buffer in checkpoint.buffers] if checkpoint is not None
-                              else [None] * config.shards)
+                                        rng=sampling_rng, timeout=config.remote_timeout, saved_shard=self._saved_shard,
+                                        ledger=self.ledger, calls=self.calls)
+            self.replay.start([_saved(checkpoint, k) for k in range(config.shards)] if checkpoint is not None
+                              else [None] * config.shards, limit=config.startup_timeout)
+            self.router = ChunkRouter(self.shards, self.ledger, self.calls, serving=self.replay.serving,
+                                      timeout=config.remote_timeout)
             actor_class = ray.remote(max_restarts=-1, max_task_retries=0)(RolloutActor)
             saved_states: list[dict[str, Any] | None] = rng_states.get("actors", [])
             states = [saved_states[i] if i < len(saved_states) else None for i in range(config.actors or 0)]
             self.actors = [_ActorSlot(cast(ActorHandle[RolloutActor], actor_class.options(
-                name=f"{token}/actor{i}").remote(i, config, shard_names, state)), rng_states=state)
-                for i, state in enumerate(states)]
+                name=f"{token}/actor{i}", scheduling_strategy=placements[config.shards + i]).remote(i, config, state)),
+                rng_states=state) for i, state in enumerate(states)]
+            self._wait_for_actors()
             self.stats = UpdateStats()
             self._next_actor = 0
             self.learner = Learner(agent, self.replay, self.limiter, prefetch=config.learner_prefetch)
@@ -189,21 +211,39 @@ class _Run:
                 self.evaluation.close()
             raise
 
+    def _wait_for_actors(self) -> None:
+        """Until every actor has started (within startup_timeout): its first rollout is then bound by remote_timeout
+        alone. An actor whose constructor raised (an environment that cannot be made there) ends the run with
+        that error, as a single-process run would."""
+        waiting = {f"actor {i}": Starting(slot.handle, slot.handle.node_id.remote())
+                   for i, slot in enumerate(self.actors)}
+        try:
+            wait_until_started(waiting, self.config.startup_timeout)
+        except RayTaskError as error:
+            raise error.as_instanceof_cause() from None  # type: ignore[no-untyped-call]
+        except RayActorError as error:
+            if error.actor_init_failed:
+                raise
+            raise ConfigError(f"an actor did not start: {str(error).strip().splitlines()[0][:200]}") from None
+
     # ---------------------------------------------------------------- the run
 
     def train(self, *, progress: bool | None, stop_after: int | None,
-              on_episode: Callable[[dict[str, float]], None] | None) -> TrainResult:
+              on_episode: EpisodeCallback | None) -> TrainResult:
         config = self.config
         self.display = RunProgress(config.episodes, None, progress_style(progress))
         self.on_episode = on_episode
-        stop_at = config.episodes if stop_after is None else min(config.episodes, self.episodes_done + stop_after)
+        self.stop_at = config.episodes if stop_after is None else min(config.episodes,
+                                                                        self.episodes_done + stop_after)
         first_episode = self.episodes_done
         try:
-            while self.episodes_done < stop_at:
+            while self.episodes_done < self.stop_at:
                 self._launch()
                 busy = self._learn()
-                self._take_reports(stop_at, wait=0.0 if busy else _IDLE_WAIT)
+                self._take_reports(wait=0.0 if busy else _IDLE_WAIT)
+                self.limiter.inserts += self.router.poll()
             self._save_checkpoint()
+            self.accounts = self._accounts()
         except KeyboardInterrupt:
             if self.episodes_done > first_episode:
                 self._save_checkpoint()
@@ -213,7 +253,12 @@ class _Run:
         self._warn_if_outrun()
         metrics = {"updates": float(self.learner.updates), "inserts": float(self.limiter.inserts),
                    "samples_per_insert": self.limiter.achieved(),
-                   "target_samples_per_insert": self.limiter.samples_per_insert}
+                   "target_samples_per_insert": self.limiter.samples_per_insert,
+                   "lost_in_transit": float(self.router.lost_in_transit)}
+        if self.accounts is not None:
+            metrics.update(stored=float(self.accounts.stored), overwritten=float(self.accounts.overwritten),
+                           lost=float(self.accounts.lost))
+        metrics.update({f"calls_{key}": float(count) for key, count in sorted(self.calls.counts.items())})
         return TrainResult(run_dir=self.folder.path, config=config, agent=self.agent,
                            episodes=self.folder.read_episodes(), metrics=metrics)
 
@@ -252,14 +297,15 @@ class _Run:
                 slot = self.actors[index]
                 if len(slot.in_flight) > depth or now < slot.idle_until:
                     continue
-                in_flight = sum(len(s.in_flight) for s in self.actors) * chunk
+                in_flight = sum(len(s.in_flight) for s in self.actors) * chunk + self.router.pending
                 if not self.limiter.can_insert(chunk, in_flight):
                     return
                 random_actions = self.total_steps + in_flight < self.config.random_steps
-                slot.in_flight[slot.handle.rollout.remote(self.weights, random_actions)] = now
+                report, chunk_ref = slot.handle.rollout.options(num_returns=2).remote(self.weights, random_actions)
+                slot.in_flight[report] = _Rollout(chunk_ref, now)
                 self._next_actor = (index + 1) % count
 
-    def _take_reports(self, stop_at: int, wait: float) -> None:
+    def _take_reports(self, wait: float) -> None:
         """Book the rollout calls that have answered (waiting up to ``wait`` seconds for one)."""
         refs = [ref for slot in self.actors for ref in slot.in_flight]
         ready, _ = ray.wait(refs, num_returns=1, timeout=wait) if refs else ([], [])
@@ -268,16 +314,20 @@ class _Run:
         now = time.monotonic()
         for index, slot in enumerate(self.actors):
             for ref in [ref for ref in slot.in_flight if ref in ready]:
-                del slot.in_flight[ref]
+                call = slot.in_flight.pop(ref)
                 try:
                     report = ray.get(ref, timeout=self.config.remote_timeout)
                 except RayError as error:
                     self._actor_failed(index, slot, error)
                     continue
                 if slot.in_flight:  # the next call starts now
-                    slot.in_flight[next(iter(slot.in_flight))] = now
-                self._book(index, slot, report, stop_at)
-            if slot.in_flight and now - min(slot.in_flight.values()) > self.config.remote_timeout:
+                    next(iter(slot.in_flight.values())).started = now
+                if report.transitions:
+                    self.router.send(call.chunk, report.transitions)
+                self._book(index, slot, report)
+            if slot.in_flight and now - min(call.started for call in slot.in_flight.values()) > \
+                    self.config.remote_timeout:
+                self.calls.count("timed_out", "rollout")
                 _log.warning("actor %d gave no answer within %g s (remote_timeout); restarting it", index,
                              self.config.remote_timeout)
                 ray.kill(slot.handle, no_restart=False)
@@ -292,13 +342,14 @@ class _Run:
             raise error.as_instanceof_cause()  # type: ignore[no-untyped-call]
         if isinstance(error, RayActorError) and error.actor_init_failed:
             raise error
+        self.calls.count("failed", "rollout")
         if not slot.failing:
             _log.warning("actor %d failed (%s); Ray restarts it and the run goes on", index,
                          str(error).strip().splitlines()[0][:160])
             slot.failing, slot.failed_incarnation = True, slot.incarnation
         slot.idle_until = time.monotonic() + _RETRY_AFTER
 
-    def _book(self, index: int, slot: _ActorSlot, report: RolloutReport, stop_at: int) -> None:
+    def _book(self, index: int, slot: _ActorSlot, report: RolloutReport) -> None:
         if slot.incarnation is not None and slot.incarnation != report.incarnation and not slot.failing:
             _log.warning("actor %d was restarted; the run goes on", index)
         if slot.failing and report.incarnation != slot.failed_incarnation:
@@ -306,9 +357,10 @@ class _Run:
         slot.incarnation = report.incarnation
         slot.rng_states = report.rng_states
         self.total_steps += report.steps
-        self.limiter.inserts += report.inserted
+        if report.weight_timeouts:
+            self.calls.count("timed_out", "weights", report.weight_timeouts)
         for episode in report.episodes:
-            if self.episodes_done >= stop_at:
+            if self.episodes_done >= self.stop_at:
                 break  # its transitions are stored; the run has all the episodes it asked for
             record = episode_record(self.episodes_done + 1, episode.episode_return, episode.steps,
                                     self.total_steps, episode.wall_seconds, self.stats)
@@ -320,12 +372,12 @@ class _Run:
             self.episodes_done += 1
             self.stats = UpdateStats()
             self.display.show(record, self.folder.returns)
-            if self.on_episode is not None:
-                self.on_episode(record)
+            if self.on_episode is not None and self.on_episode(record) is False:
+                self.stop_at = self.episodes_done
             if self.evaluation is not None and self.evaluation.due(
                     self.total_steps, ending=self.episodes_done == self.config.episodes):
                 self.evaluation.run(self.agent.act, self.episodes_done, self.total_steps)
-            if self.episodes_done % self.config.checkpoint_every == 0 and self.episodes_done < stop_at:
+            if self.episodes_done % self.config.checkpoint_every == 0 and self.episodes_done < self.stop_at:
                 self._save_checkpoint()
 
     # ---------------------------------------------------------------- learner
@@ -348,23 +400,66 @@ class _Run:
     # ---------------------------------------------------------------- checkpoints
 
     def _save_checkpoint(self) -> None:
+        # Every insert sent has answered first, so that the shards hold exactly what the ledger counts.
+        self.limiter.inserts += self.router.settle(self.config.remote_timeout)
         # A shard that cannot be read now (down, or too slow) keeps what the last checkpoint held of it.
         with self.learner.lock:  # the prefetching thread draws nothing meanwhile
             snapshots = self.replay.snapshots()
             rng_states = {"learner": self.replay.rng.bit_generator.state,
                           "actors": [slot.rng_states for slot in self.actors]}
-        buffers = [buffer if buffer is not None else self._saved_shard(k) for k, buffer in enumerate(snapshots)]
-        counters = {"updates": self.learner.updates, "samples": self.limiter.samples, "inserts": self.limiter.inserts}
+        saved = [snapshot if snapshot is not None else self._saved_shard(k) or self._empty_shard(k)
+                 for k, snapshot in enumerate(snapshots)]
+        counters = {"updates": self.learner.updates, "samples": self.limiter.samples, "inserts": self.limiter.inserts,
+                    "lost": self.ledger.lost(), **{f"shard{k}_added": shard.added for k, shard in enumerate(saved)}}
         self.last_checkpoint = write_checkpoint(
             self.folder.checkpoints, config=self.config, episodes_done=self.episodes_done, total_steps=self.total_steps,
-            agent_state=self.agent.state_dict(), buffer=[buffer if buffer is not None else self._empty_shard(k)
-                                                         for k, buffer in enumerate(buffers)],
-            rng_states=rng_states, keep=self.config.keep_checkpoints, counters=counters)
+            agent_state=self.agent.state_dict(), buffer=[shard.buffer for shard in saved], rng_states=rng_states,
+            keep=self.config.keep_checkpoints, counters=counters)
+        self.last_counters = counters
 
-    def _saved_shard(self, k: int) -> Buffer | None:
-        """Shard k's buffer in the run's last checkpoint (None before the first)."""
-        return None if self.last_checkpoint is None else shard_buffer(load_buffer(self.last_checkpoint / shard_file(k)))
+    def _saved_shard(self, k: int) -> SavedShard | None:
+        """Shard k in the run's last checkpoint (None before the first)."""
+        if self.last_checkpoint is None:
+            return None
+        buffer = shard_buffer(load_buffer(self.last_checkpoint / shard_file(k)))
+        return SavedShard(buffer, self.last_counters.get(f"shard{k}_added", len(buffer)))
 
-    def _empty_shard(self, k: int) -> Buffer:
-        return shard_buffer(make_buffer(self.config, self.obs_dim, self.act_dim, seed=k,
-                                        capacity=shard_capacity(self.config, k)))
+    def _empty_shard(self, k: int) -> SavedShard:
+        return SavedShard(shard_buffer(make_buffer(self.config, self.obs_dim, self.act_dim, seed=k,
+                                                   capacity=shard_capacity(self.config, k))), 0)
+
+    def _accounts(self) -> Accounts | None:
+        """The ledger against the shards' counts (after the last checkpoint: every insert has answered); None, with
+        a warning, when a shard does not answer or is restarting, and a warning when it does not balance."""
+        statuses = self.replay.statuses()
+        if any(status is None or not status.started for status in statuses):
+            _log.warning("the transitions could not be accounted for: a replay shard did not answer or was "
+                         "restarting when the run ended")
+            return None
+        accounts = self.ledger.accounts([status for status in statuses if status is not None])
+        if not accounts.balanced:
+            _log.warning("the transitions do not balance: %d inserted, %d stored + %d overwritten + %d lost",
+                         accounts.inserted, accounts.stored, accounts.overwritten, accounts.lost)
+        return accounts
+
+
+def _spread(count: int) -> list[Any]:
+    """Where each of ``count`` actors goes: the cluster's living nodes with a CPU in turn, each as a soft preference
+    (Ray places one elsewhere when its node cannot take it, and restarts it elsewhere when its node is lost).
+
+    Ray's own "SPREAD" strategy is a best effort that put both shards and an actor on one of three nodes here, with
+    another node holding one actor; Ray's default packs a node until it is half busy.
+    """
+    living = [node for node in ray.nodes()  # type: ignore[no-untyped-call]
+              if node.get("Alive") and node.get("Resources", {}).get("CPU", 0) > 0]
+    nodes = sorted(living, key=lambda node: not node.get("Resources", {}).get("node:__internal_head__"))
+    if not nodes:
+        return ["SPREAD"] * count
+    return [NodeAffinitySchedulingStrategy(nodes[i % len(nodes)]["NodeID"], soft=True) for i in range(count)]
+
+
+def _saved(checkpoint: Checkpoint, k: int) -> SavedShard:
+    """Shard k of a distributed checkpoint (one written before shards counted what they added holds no
+    overwritten transitions as far as the ledger knows)."""
+    buffer = shard_buffer(checkpoint.buffers[k])
+    return SavedShard(buffer, checkpoint.counters.get(f"shard{k}_added", len(buffer)))

@@ -1,15 +1,19 @@
 """A replay shard: one of the engine's buffers, inside a Ray actor.
 
 Ray runs an actor's calls one at a time, in the order each caller sent them,
-so the shard needs no locks: actors insert chunks, the learner samples at the
-positions it chose (:mod:`pe_ddpg.distributed.learner` stratifies over all
-shards together) and sends its priority updates with its next request.
+so the shard needs no locks: the driver inserts the actors' chunks
+(:mod:`pe_ddpg.distributed.routing`), the learner samples at the positions it
+chose (:mod:`pe_ddpg.distributed.learner` stratifies over all shards together)
+and sends its priority updates with its next request.
 
 Every shard process has an incarnation, drawn when it starts. A shard that Ray
 restarted has a new one: the learner sees it, drops the priority updates meant
 for the old one, and gives the shard its buffer from the last checkpoint
-(:meth:`ReplayShard.start`); chunks that actors sent to the new process
-before that are kept and added after it.
+(:meth:`ReplayShard.start`); chunks sent to the new process before that are
+kept and added after it. A shard counts the transitions its buffer has taken
+since the run began (``added``, carried over in checkpoints): those it does
+not hold were overwritten, which is what lets the driver account for every
+transition inserted.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import numpy as np
 from ..buffers import AnyBuffer, PrioritizedReplayBuffer, RankPrioritizedReplayBuffer, ReplayBuffer, make_buffer
 from ..config import Config, ConfigError
 
-__all__ = ["Chunk", "PriorityUpdate", "ReplayShard", "ShardBatch", "ShardStatus", "shard_capacity"]
+__all__ = ["Chunk", "PriorityUpdate", "ReplayShard", "SavedShard", "ShardBatch", "ShardStatus", "shard_capacity"]
 
 Buffer = PrioritizedReplayBuffer | ReplayBuffer
 
@@ -68,6 +72,19 @@ class ShardStatus:
     """The sampling mass: the sum of the priorities (prioritized), or the number of transitions (uniform)."""
     min_stored_priority: float
     """The smallest positive priority (inf when none; 1 for a uniform shard)."""
+    added: int
+    """Transitions the buffer has taken since the run began, the restored buffer's included: those beyond
+    ``size`` were overwritten."""
+    restored: int
+    """``added`` of the buffer this incarnation started from (0 for an empty one)."""
+
+
+@dataclass(frozen=True)
+class SavedShard:
+    """A shard's buffer and its ``added`` count, as a checkpoint holds them."""
+
+    buffer: Buffer
+    added: int
 
 
 @dataclass(frozen=True)
@@ -104,15 +121,19 @@ class ReplayShard:
         self.index = index
         self.incarnation = uuid.uuid4().hex
         self._buffer = shard_buffer(make_buffer(config, obs_dim, act_dim, seed, capacity=shard_capacity(config, index)))
+        self._added = self._restored = 0
         # Chunks received before start(); None once started.
         self._early: list[Chunk] | None = []
 
-    def start(self, saved: Buffer | None) -> ShardStatus:
+    def start(self, saved: SavedShard | None) -> ShardStatus:
         """Begin serving: with ``saved`` (a checkpoint's buffer for this shard) in place of the empty buffer; then
         the chunks received so far are added."""
+        if self._early is None:
+            raise RuntimeError(f"replay shard {self.index} has started already")
         if saved is not None:
-            self._buffer = saved
-        early, self._early = self._early or [], None
+            self._buffer = shard_buffer(saved.buffer)
+            self._added = self._restored = saved.added
+        early, self._early = self._early, None
         for chunk in early:
             self._add(chunk)
         return self.status()
@@ -145,13 +166,25 @@ class ReplayShard:
             total, minimum = self._buffer.total_priority, self._buffer.min_stored_priority
         else:
             total, minimum = float(size), 1.0
-        return ShardStatus(self.index, self.incarnation, self._early is None, size, total, minimum)
+        return ShardStatus(self.index, self.incarnation, self._early is None, size, total, minimum, self._added,
+                           self._restored)
 
-    def snapshot(self) -> Buffer:
-        """The whole buffer (Ray pickles it through the engine's state: arrays, not objects)."""
-        return self._buffer
+    def snapshot(self) -> SavedShard:
+        """The whole buffer and its count (Ray pickles the buffer through the engine's state: arrays, not
+        objects). A shard that has not started yet (Ray restarted it; the driver has not given it its buffer back)
+        refuses: its buffer is not the shard's."""
+        if self._early is not None:
+            raise RuntimeError(f"replay shard {self.index} has not started")
+        return SavedShard(self._buffer, self._added)
+
+    def node_id(self) -> str:
+        """The Ray node this shard runs on (where placement put it)."""
+        import ray  # a shard is plain Python outside Ray
+
+        return str(ray.get_runtime_context().get_node_id())
 
     def _add(self, chunk: Chunk) -> None:
         slots = self._buffer.extend(chunk.obs, chunk.act, chunk.reward, chunk.next_obs, chunk.terminated, chunk.steps)
+        self._added += len(chunk)
         if chunk.td_errors is not None:
             self._buffer.update_priorities(slots, chunk.td_errors)
