@@ -33,6 +33,7 @@ except ValueError:
 from pe_ddpg.distributed.learner import ShardedReplay, split_positions
 from pe_ddpg.distributed.shard import Chunk, ReplayShard
 from processes import descendants
+from ray.exceptions import RayActorError
 from test_buffer_distribution import grouped_chisquare
 
 # Small networks, short episodes, the replay ratio held (ratio_tolerance): seconds per run.
@@ -321,6 +322,18 @@ def test_an_environment_that_raises_ends_the_run_with_its_error(tmp_path: Path) 
     with pytest.raises(RuntimeError, match="the plant's sensor failed"):
         train(config, out=tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()  # it failed before its first episode
+    deadline = time.monotonic() + 30
+    while ray.util.list_named_actors() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert ray.util.list_named_actors() == []
+
+
+@pytest.mark.slow
+def test_an_environment_that_cannot_be_made_on_the_actors_ends_the_run_at_its_start(tmp_path: Path) -> None:
+    config = preset("default", **{**FAST, "env_id": "toy_envs:PeDdpgTest/Unmakeable-v0", "episodes": 10})
+    with pytest.raises(RayActorError, match="no plant on this node"):
+        train(config, out=tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
     deadline = time.monotonic() + 30
     while ray.util.list_named_actors() and time.monotonic() < deadline:
         time.sleep(0.2)

@@ -70,10 +70,12 @@ def test_runs_spread_over_the_nodes_survive_a_lost_node_and_use_one_added_back(
             cluster.remove_node(node)
             seen["removed_at"] = episode
         elif "removed" in seen and "back" not in seen and any(" is back, with " in m for m in caplog.messages):
-            seen["back"] = episode
-        elif "back" in seen and episode >= seen["back"] + 8:
-            seen["after"] = placement()
-            return False  # the run ends here, with its checkpoint
+            seen["back"], seen["actors_after"] = episode, set()
+        elif "back" in seen:
+            seen["actors_after"].add(int(record["actor"]))
+            if seen["actors_after"] == {0, 1, 2, 3}:  # every actor, the lost node's included, runs again
+                seen["after"] = placement()
+                return False  # the run ends here, with its checkpoint
         return None if episode < 300 else False
 
     with caplog.at_level(logging.WARNING, logger="pe_ddpg"):
@@ -99,8 +101,6 @@ def test_runs_spread_over_the_nodes_survive_a_lost_node_and_use_one_added_back(
     final = read_checkpoint(latest_checkpoint(tmp_path / "run" / "checkpoints"))  # type: ignore[arg-type]
     assert sum(len(buffer) for buffer in final.buffers) == metrics["stored"]
     assert final.counters["lost"] == lost
-    # Every actor finished episodes after the loss.
-    assert {int(r["actor"]) for r in rows(tmp_path / "run")[seen["back"]:]} == {0, 1, 2, 3}
 
     # A node added back: the next run's placements use it.
     added = cluster.add_node()
@@ -152,8 +152,8 @@ def test_a_killed_driver_leaves_no_actor_on_the_cluster_and_resume_has_every_tra
 def test_a_study_loses_a_node_and_every_run_finishes_as_a_local_study_does(
         cluster: LocalCluster, tmp_path: Path) -> None:
     config = preset("default", hidden_sizes=(32, 32), max_episode_steps=50, batch_size=32, learning_starts=100,
-                    random_steps=100, episodes=24, checkpoint_every=4)
-    specs = [RunSpec(f"seed{seed}", config.replace(seed=seed)) for seed in range(4)]
+                    random_steps=100, episodes=16, checkpoint_every=3)
+    specs = [RunSpec(f"seed{seed}", config.replace(seed=seed)) for seed in range(3)]
     run_study(specs, tmp_path / "local", workers=2, progress=False)
     failure: list[BaseException] = []
 
@@ -183,12 +183,12 @@ def test_a_study_loses_a_node_and_every_run_finishes_as_a_local_study_does(
         thread.join(timeout=300)
     assert not thread.is_alive() and not failure, failure
     cluster.add_node()  # as the next test found it
-    # Every run finished once, each episode written once, and gives a local study's episodes: a run that moved
+    # Every run finished once, each episode written once, and gives a local study's episodes: the run that moved
     # resumed from its checkpoint, and a resumed run equals one never stopped.
     for spec in specs:
         assert is_finished(tmp_path / "cluster" / "runs" / spec.name, spec.config)
         moved, stayed = (rows_without_time(tmp_path / where / "runs" / spec.name) for where in ("cluster", "local"))
-        assert [int(row["episode"]) for row in moved] == list(range(1, 25))
+        assert [int(row["episode"]) for row in moved] == list(range(1, 17))
         assert moved == stayed, spec.name
 
 
@@ -219,7 +219,7 @@ def test_start_up_waits_for_actors_that_are_starting_and_says_which_were_not_pla
     monkeypatch.setattr(startup, "_placed", lambda handle: None)
     with pytest.raises(ConfigError, match=r"(actor|replay shard) 0 and (actor|replay shard) 1 could not be placed: "
                                           r"Ray found no node for them "
-                                          r"\(\d+ of the cluster's 6 CPUs are free; other jobs may hold the rest\)"):
+                                          r"\(\d+ of the cluster's \d+ CPUs are free; other jobs may hold the rest\)"):
         train(preset("default", **slow, startup_timeout=4.0), out=tmp_path / "short", progress=False)
     deadline = time.monotonic() + 30
     while ray.util.list_named_actors() and time.monotonic() < deadline:

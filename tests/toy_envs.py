@@ -48,6 +48,20 @@ class SlowStart(Target):
 gym.register("PeDdpgTest/SlowStart-v0", entry_point=SlowStart, max_episode_steps=25)
 
 
+class Unmakeable(Target):
+    """Target that cannot be made inside a Ray actor: a plant reachable from the driver's machine only."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        import ray
+
+        if ray.is_initialized() and ray.get_runtime_context().get_actor_id() is not None:
+            raise RuntimeError("no plant on this node")
+
+
+gym.register("PeDdpgTest/Unmakeable-v0", entry_point=Unmakeable, max_episode_steps=25)
+
+
 class Count(gym.Env[np.ndarray, np.ndarray]):
     """The state is the step within the episode, t; the reward of step t is t + 1, whatever the action. Terminates
     after ``terminate_after`` steps if that is set: every return and bootstrap can be written out by hand."""

@@ -79,8 +79,9 @@ class RolloutReport:
     transitions: int
     """Transitions in the call's chunk (fewer than steps with n-step returns at an episode's start; 0: no chunk)."""
     episodes: list[Episode]
-    weight_timeouts: int
-    """Fetches of newer weights that timed out during this call (the actor acted with the ones it had)."""
+    weight_fetches_failed: int
+    """Fetches of newer weights that timed out or found the object lost during this call (the actor acted with the
+    ones it had)."""
     rng_states: dict[str, Any]
     """The environment's, the noise's and the random actions' RNG states after this call (for checkpoints)."""
 
@@ -117,7 +118,7 @@ class RolloutActor:
     def rollout(self, weights: Weights, random_actions: bool) -> tuple[RolloutReport, Chunk | None]:
         """Step chunk_size times (uniformly random actions if ``random_actions``): the report and the chunk (None
         when no transition completed). Called with ``num_returns=2``."""
-        weight_timeouts = self._refresh(weights)
+        weight_fetches_failed = self._refresh(weights)
         rows: dict[str, list[Any]] = {name: [] for name in Transition._fields}
         episodes = []
         for _ in range(self.config.chunk_size):
@@ -148,11 +149,11 @@ class RolloutActor:
             td_errors = self.agent.td_errors(**arrays) if self.config.prioritized else None
             chunk = Chunk(**arrays, td_errors=td_errors)
         report = RolloutReport(self.index, self.incarnation, self.config.chunk_size, len(arrays["reward"]), episodes,
-                               weight_timeouts, self._rng_states())
+                               weight_fetches_failed, self._rng_states())
         return report, chunk
 
     def _refresh(self, weights: Weights) -> int:
-        """Load ``weights`` if they are newer; how many fetches timed out (0 or 1)."""
+        """Load ``weights`` if they are newer; how many fetches failed (0 or 1)."""
         if weights.version <= self.version:
             return 0
         try:

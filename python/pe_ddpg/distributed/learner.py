@@ -52,7 +52,7 @@ from ..config import ConfigError
 from .rate_limiter import SampleToInsertRatio
 from .routing import RemoteCalls, TransitionLedger
 from .shard import PriorityUpdate, ReplayShard, SavedShard, ShardBatch, ShardStatus
-from .startup import Starting, wait_until_started
+from .startup import StartError, Starting, wait_until_started
 
 __all__ = ["Learner", "SampledBatch", "ShardedReplay", "importance_weights", "split_positions"]
 
@@ -150,8 +150,8 @@ class ShardedReplay:
                    for k, (handle, buffer) in enumerate(zip(self.handles, saved, strict=True))}
         try:
             answers = wait_until_started(waiting, self.timeout if limit is None else limit)
-        except RayError as error:
-            raise ConfigError(f"a replay shard did not start: {_reason(error)}") from None
+        except StartError as failed:
+            raise ConfigError(f"{failed.name} did not start: {_reason(failed.error)}") from None
         for index in range(len(self.handles)):
             status = self.status[index] = answers[f"replay shard {index}"]
             self.ledger.started(index, status.incarnation, status.restored)

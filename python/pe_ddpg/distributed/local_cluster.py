@@ -4,8 +4,8 @@ Each node is its own raylet and object store, made with Ray's own harness
 (``ray.cluster_utils.Cluster``, as Ray's test suite does), listening on
 127.0.0.1 only. Removing a node kills its raylet, its object store and every
 worker on it, as losing a machine would. The head's failure detector is
-tightened (a node is declared dead after about 2 s instead of 30) so that a
-removed node's actors are restarted elsewhere within seconds.
+tightened (a node is declared dead after about 10 s instead of 20) so that a
+removed node's actors are restarted elsewhere soon.
 
     with LocalCluster(nodes=3, cpus_per_node=2) as cluster:
         pe_ddpg.train(pe_ddpg.preset("default", actors=4, shards=2, ray_address=cluster.address))
@@ -27,10 +27,10 @@ from . import import_ray
 
 __all__ = ["LocalCluster"]
 
-# What the head's GCS waits before it declares a node dead: 4 missed checks, 0.5 s apart (Ray's default: 5, 3 s
-# apart after a 5 s delay).
-_HEALTH_CHECKS = {"health_check_initial_delay_ms": 0, "health_check_period_ms": 500,
-                  "health_check_failure_threshold": 4}
+# What the head's GCS waits before it declares a node dead: 10 missed checks, 1 s apart (Ray's default: 5, 3 s
+# apart after a 5 s delay). 4 checks 0.5 s apart declared living nodes dead on this 2-core machine under load.
+_HEALTH_CHECKS = {"health_check_initial_delay_ms": 0, "health_check_period_ms": 1000,
+                  "health_check_failure_threshold": 10}
 
 
 class LocalCluster:

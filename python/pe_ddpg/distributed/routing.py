@@ -10,7 +10,8 @@ that dies between its insert and its report would leave transitions in a shard
 that no one had counted.
 
 A chunk whose insert fails (its shard died) goes to the next serving shard; one
-that no shard can take now waits at the driver. An insert that takes longer
+that no shard can take now waits at the driver. A shard that raises on a chunk
+ends the run with that error: any other shard would raise too. An insert that takes longer
 than ``remote_timeout`` is counted as timed out and is still waited for (a late
 answer still counts), since sending the chunk elsewhere could store it twice.
 
@@ -35,7 +36,7 @@ from dataclasses import dataclass, field
 
 import ray
 from ray.actor import ActorHandle
-from ray.exceptions import GetTimeoutError, ObjectLostError, RayError
+from ray.exceptions import GetTimeoutError, ObjectLostError, RayError, RayTaskError
 
 from .shard import Chunk, ReplayShard, ShardStatus
 
@@ -220,6 +221,8 @@ class ChunkRouter:
             self.calls.count("failed", "insert")
             self.lost_in_transit += insert.transitions
             return 0
+        except RayTaskError as error:  # the shard refused the chunk: another would too, so the run ends with it
+            raise error.as_instanceof_cause() from None  # type: ignore[no-untyped-call]
         except (GetTimeoutError, RayError):
             self.calls.count("failed", "insert")
             self.calls.count("retried", "insert")

@@ -41,7 +41,7 @@ from .learner import Learner, ShardedReplay
 from .rate_limiter import SampleToInsertRatio
 from .routing import Accounts, ChunkRouter, RemoteCalls, TransitionLedger
 from .shard import Chunk, ReplayShard, SavedShard, shard_buffer, shard_capacity
-from .startup import Starting, wait_until_started
+from .startup import StartError, Starting, wait_until_started
 
 __all__ = ["train_distributed"]
 
@@ -219,12 +219,13 @@ class _Run:
                    for i, slot in enumerate(self.actors)}
         try:
             wait_until_started(waiting, self.config.startup_timeout)
-        except RayTaskError as error:
-            raise error.as_instanceof_cause() from None  # type: ignore[no-untyped-call]
-        except RayActorError as error:
-            if error.actor_init_failed:
-                raise
-            raise ConfigError(f"an actor did not start: {str(error).strip().splitlines()[0][:200]}") from None
+        except StartError as failed:
+            error = failed.error
+            if isinstance(error, RayTaskError):
+                raise error.as_instanceof_cause() from None  # type: ignore[no-untyped-call]
+            if isinstance(error, RayActorError) and error.actor_init_failed:
+                raise error from None
+            raise ConfigError(f"{failed.name} did not start: {str(error).strip().splitlines()[0][:200]}") from None
 
     # ---------------------------------------------------------------- the run
 
@@ -357,8 +358,8 @@ class _Run:
         slot.incarnation = report.incarnation
         slot.rng_states = report.rng_states
         self.total_steps += report.steps
-        if report.weight_timeouts:
-            self.calls.count("timed_out", "weights", report.weight_timeouts)
+        if report.weight_fetches_failed:
+            self.calls.count("failed", "weights", report.weight_fetches_failed)
         for episode in report.episodes:
             if self.episodes_done >= self.stop_at:
                 break  # its transitions are stored; the run has all the episodes it asked for

@@ -22,10 +22,11 @@ from typing import Any
 
 import ray
 from ray.actor import ActorHandle
+from ray.exceptions import RayError
 
 from ..config import ConfigError
 
-__all__ = ["Starting", "wait_until_started"]
+__all__ = ["StartError", "Starting", "wait_until_started"]
 
 _log = logging.getLogger("pe_ddpg")
 _REPORT_EVERY = 15.0
@@ -40,8 +41,17 @@ class Starting:
     ref: ray.ObjectRef[Any]
 
 
+class StartError(Exception):
+    """The call of ``name`` raised ``error`` (a Ray error: its constructor failed, its process died)."""
+
+    def __init__(self, name: str, error: RayError) -> None:
+        super().__init__(f"{name} did not start: {error}")
+        self.name = name
+        self.error = error
+
+
 def wait_until_started(waiting: Mapping[str, Starting], limit: float) -> dict[str, Any]:
-    """Each call's answer (raising what a call raised), once all have answered, within ``limit`` seconds."""
+    """Each call's answer, once all have answered, within ``limit`` seconds (StartError for a call that raised)."""
     started = time.monotonic()
     reported = started
     placed_at: dict[str, float] = {}
@@ -53,7 +63,10 @@ def wait_until_started(waiting: Mapping[str, Starting], limit: float) -> dict[st
         ready, _ = ray.wait([item.ref for item in left.values()], num_returns=len(left), timeout=_POLL)
         for name, item in left.items():
             if item.ref in ready:
-                answered[name] = ray.get(item.ref, timeout=0)
+                try:
+                    answered[name] = ray.get(item.ref, timeout=0)
+                except RayError as error:
+                    raise StartError(name, error) from None
         left = {name: item for name, item in left.items() if name not in answered}
         if not left:
             return answered
