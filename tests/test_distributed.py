@@ -48,7 +48,8 @@ def cluster() -> Iterator[None]:
     tests = str(Path(__file__).parent)
     path = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = tests if not path else f"{tests}{os.pathsep}{path}"
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
+    # "local": a cluster of its own; ray.init() would join the newest one on this machine, another test's.
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
              configure_logging=False)
     yield
     ray.shutdown()

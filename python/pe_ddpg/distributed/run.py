@@ -242,7 +242,8 @@ class _Run:
                 self._launch()
                 busy = self._learn()
                 self._take_reports(wait=0.0 if busy else _IDLE_WAIT)
-                self.limiter.inserts += self.router.poll()
+                self.router.poll()
+                self.limiter.inserts = self.ledger.inserted  # one count of the inserts: the ledger's
             self._save_checkpoint()
             self.accounts = self._accounts()
         except KeyboardInterrupt:
@@ -402,7 +403,8 @@ class _Run:
 
     def _save_checkpoint(self) -> None:
         # Every insert sent has answered first, so that the shards hold exactly what the ledger counts.
-        self.limiter.inserts += self.router.settle(self.config.remote_timeout)
+        self.router.settle(self.config.remote_timeout)
+        self.limiter.inserts = self.ledger.inserted
         # A shard that cannot be read now (down, or too slow) keeps what the last checkpoint held of it.
         with self.learner.lock:  # the prefetching thread draws nothing meanwhile
             snapshots = self.replay.snapshots()
@@ -410,7 +412,7 @@ class _Run:
                           "actors": [slot.rng_states for slot in self.actors]}
         saved = [snapshot if snapshot is not None else self._saved_shard(k) or self._empty_shard(k)
                  for k, snapshot in enumerate(snapshots)]
-        counters = {"updates": self.learner.updates, "samples": self.limiter.samples, "inserts": self.limiter.inserts,
+        counters = {"updates": self.learner.updates, "samples": self.limiter.samples, "inserts": self.ledger.inserted,
                     "lost": self.ledger.lost(), **{f"shard{k}_added": shard.added for k, shard in enumerate(saved)}}
         self.last_checkpoint = write_checkpoint(
             self.folder.checkpoints, config=self.config, episodes_done=self.episodes_done, total_steps=self.total_steps,
