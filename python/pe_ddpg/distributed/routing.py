@@ -175,15 +175,13 @@ class ChunkRouter:
         self._waiting.append(_Insert(chunk, transitions))
         self._dispatch()
 
-    def poll(self, wait: float = 0.0) -> int:
-        """Book the inserts that have answered (waiting up to ``wait`` seconds for all of them); the transitions
-        they acknowledged."""
-        acknowledged = 0
+    def poll(self, wait: float = 0.0) -> None:
+        """Book the inserts that have answered (waiting up to ``wait`` seconds for all of them) in the ledger."""
         if self._in_flight:
             refs = list(self._in_flight)
             ready, _ = ray.wait(refs, num_returns=len(refs), timeout=wait)
             for ref in ready:
-                acknowledged += self._book(ref, self._in_flight.pop(ref))
+                self._book(ref, self._in_flight.pop(ref))
             now = time.monotonic()
             for insert in self._in_flight.values():
                 if not insert.timed_out and now - insert.sent_at > self.timeout:
@@ -192,18 +190,16 @@ class ChunkRouter:
                     _log.warning("replay shard %d gave no answer to an insert within %g s (remote_timeout); the "
                                  "driver waits on for it", insert.shard, self.timeout)
         self._dispatch()
-        return acknowledged
 
-    def settle(self, timeout: float) -> int:
+    def settle(self, timeout: float) -> None:
         """Send what waits and wait (up to ``timeout`` seconds) until every insert has answered, as before a
-        checkpoint; the transitions acknowledged meanwhile."""
+        checkpoint."""
         deadline = time.monotonic() + timeout
-        acknowledged = self.poll()
+        self.poll()
         while (self._in_flight or self._waiting) and time.monotonic() < deadline:
-            acknowledged += self.poll(wait=min(0.05, max(deadline - time.monotonic(), 0.0)))
+            self.poll(wait=min(0.05, max(deadline - time.monotonic(), 0.0)))
             if self._waiting and not self.serving():
                 break  # no shard serves: what waits stays for later
-        return acknowledged
 
     def _dispatch(self) -> None:
         serving = self.serving()
@@ -214,19 +210,18 @@ class ChunkRouter:
             insert.sent_at, insert.timed_out = time.monotonic(), False
             self._in_flight[self.handles[insert.shard].insert.remote(insert.chunk)] = insert
 
-    def _book(self, ref: ray.ObjectRef[ShardStatus], insert: _Insert) -> int:
+    def _book(self, ref: ray.ObjectRef[ShardStatus], insert: _Insert) -> None:
         try:
             status = ray.get(ref, timeout=self.timeout)
         except ObjectLostError:  # the chunk itself: the shard never took it, and no other can
             self.calls.count("failed", "insert")
             self.lost_in_transit += insert.transitions
-            return 0
+            return
         except RayTaskError as error:  # the shard refused the chunk: another would too, so the run ends with it
             raise error.as_instanceof_cause() from None  # type: ignore[no-untyped-call]
         except (GetTimeoutError, RayError):
             self.calls.count("failed", "insert")
             self.calls.count("retried", "insert")
             self._waiting.append(insert)  # to the next serving shard
-            return 0
+            return
         self.ledger.acknowledged(insert.shard, status.incarnation, insert.transitions)
-        return insert.transitions
