@@ -101,6 +101,43 @@ def test_the_ledger_counts_what_a_dead_shard_had_taken_since_its_checkpoint_as_l
     assert resumed.lost() == 140 and resumed.inserted == 520
 
 
+@pytest.mark.parametrize("interrupt", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupt_during_a_poll_acts_once_the_answers_are_booked(interrupt: int) -> None:
+    from pe_ddpg.distributed.routing import _interrupts_held
+
+    received: list[int] = []
+    booked: list[bool] = []
+
+    def handler(signum: int, frame: types.FrameType | None) -> None:
+        received.append(signum)
+        raise KeyboardInterrupt
+
+    def poll() -> None:
+        with _interrupts_held():
+            os.kill(os.getpid(), interrupt)
+            time.sleep(0.05)  # the signal is delivered in here, and waits
+            booked.append(received == [])
+
+    def interrupted() -> None:
+        os.kill(os.getpid(), interrupt)
+        time.sleep(1.0)
+
+    # Set here: a background job of a script starts with SIGINT ignored.
+    previous = {signum: signal.signal(signum, handler) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            poll()
+        assert booked == [True] and received == [interrupt]
+        # The handlers are back as they were: the next interrupt acts at once.
+        assert signal.getsignal(signal.SIGINT) is handler and signal.getsignal(signal.SIGTERM) is handler
+        with pytest.raises(KeyboardInterrupt):
+            interrupted()
+        assert received == [interrupt, interrupt]
+    finally:
+        for signum, handler_before in previous.items():
+            signal.signal(signum, handler_before)
+
+
 def test_remote_calls_are_counted_by_kind_and_outcome() -> None:
     calls = RemoteCalls()
     calls.count("failed", "insert")
@@ -284,9 +321,9 @@ def test_a_stop_writes_a_checkpoint_and_leaves_no_ray_process_running(
     assert checkpoint is not None
     saved = read_checkpoint(checkpoint)
     assert saved.episodes_done == _episodes(run) >= 5
-    # Inserts on their way when the stop came are waited for; but the signal may land between a shard's answer
-    # and the driver's booking of it, so the shards may hold a chunk or two more than the checkpoint counts.
-    assert len(saved.buffers) == 2 and sum(len(b) for b in saved.buffers) >= saved.counters["inserts"] > 0
+    # Inserts on their way when the stop came are waited for, and the signal waits while an answer is booked: the
+    # shards hold exactly what the checkpoint counts.
+    assert len(saved.buffers) == 2 and sum(len(b) for b in saved.buffers) == saved.counters["inserts"] > 0
     if code != 130:
         return  # the same checkpoint either way: resuming from it is shown once, after Ctrl-C (a Ray start saved)
     done = subprocess.run([sys.executable, "-m", "pe_ddpg", "train", "--episodes", str(saved.episodes_done + 2),

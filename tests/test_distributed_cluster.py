@@ -208,10 +208,10 @@ def test_start_up_waits_for_actors_that_are_starting_and_says_which_were_not_pla
     assert waits and all("(startup_timeout 120 s)" in m for m in waits), caplog.messages
     assert any("actor 0 starting on node " in m for m in waits), waits
     # Too short a limit: the run says they were placed and starting, and the setting to raise; nothing is left.
-    # (The shards may be the ones still starting, on a machine this busy: they are waited for first.)
-    with pytest.raises(ConfigError, match=r"did not start within 10 s \(startup_timeout\): (actor|replay shard) 0 "
-                                          r"and (actor|replay shard) 1 were placed and still starting after \d+ s "
-                                          r".*raise startup_timeout"):
+    # (On a machine this busy the shards, waited for first, may be the ones still starting, or one of them.)
+    with pytest.raises(ConfigError, match=r"did not start within 10 s \(startup_timeout\): (actor|replay shard) [01] "
+                                          r"(and (actor|replay shard) 1 were|was) placed and still starting after "
+                                          r"\d+ s .*raise startup_timeout"):
         train(preset("default", **slow, startup_timeout=10.0), out=tmp_path / "short", progress=False)
     assert not (tmp_path / "short").exists()
     # Not placed (as Ray's actor table would show them, with no worker process yet): said so, with the

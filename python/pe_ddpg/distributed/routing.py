@@ -27,12 +27,15 @@ not a definition (bench/soak.py and the tests assert it).
 from __future__ import annotations
 
 import collections
+import contextlib
 import itertools
 import logging
+import signal
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from types import FrameType
 
 import ray
 from ray.actor import ActorHandle
@@ -177,6 +180,10 @@ class ChunkRouter:
 
     def poll(self, wait: float = 0.0) -> None:
         """Book the inserts that have answered (waiting up to ``wait`` seconds for all of them) in the ledger."""
+        with _interrupts_held():
+            self._poll(wait)
+
+    def _poll(self, wait: float) -> None:
         if self._in_flight:
             refs = list(self._in_flight)
             ready, _ = ray.wait(refs, num_returns=len(refs), timeout=wait)
@@ -225,3 +232,29 @@ class ChunkRouter:
             self._waiting.append(insert)  # to the next serving shard
             return
         self.ledger.acknowledged(insert.shard, status.incarnation, insert.transitions)
+
+
+@contextlib.contextmanager
+def _interrupts_held() -> Iterator[None]:
+    """Ctrl-C and SIGTERM (whose Python handlers raise) wait until the block has run, then act as they would have.
+
+    Between a shard's answer and its booking, an interrupt would leave the checkpoint it ends with counting fewer
+    transitions than its shards hold; held over a poll (at most its ``wait``), the books stay exact."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[tuple[int, FrameType | None]] = []
+    handlers: dict[int, Callable[[int, FrameType | None], object]] = {}
+    for interrupt in (signal.SIGINT, signal.SIGTERM):
+        handler = signal.getsignal(interrupt)
+        if callable(handler):
+            handlers[interrupt] = handler
+    for number in handlers:
+        signal.signal(number, lambda number, frame: held.append((number, frame)))
+    try:
+        yield
+    finally:
+        for number, handler in handlers.items():
+            signal.signal(number, handler)
+        for number, frame in held[:1]:  # the first one acts; it ends the run
+            handlers[number](number, frame)
