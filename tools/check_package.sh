@@ -95,6 +95,10 @@ case $installed in
   *) echo "check_package: the tests would import $installed, not the installed wheel" >&2; exit 1 ;;
 esac
 "$WORK/venv/bin/pe-ddpg" --version
+# Ray's own modules compiled now, once: the first Ray start in a venv installed without byte-compiling has each of
+# its processes compile what it imports, and under CI's load the dashboard agent once took 16 s to write the port
+# file that its raylet waits 15 s for (the raylet aborted, and the fixture's node never registered).
+"$WORK/venv/bin/python" -m compileall -q -j 0 "$("$WORK/venv/bin/python" -c 'import os, ray; print(os.path.dirname(ray.__file__))')" > /dev/null
 say "installed into a fresh venv without a compiler"
 "$WORK/venv/bin/python" -m pytest "$ROOT/tests" -p no:cacheprovider "$@"
 say "the fast tier passed against the installed wheel"
