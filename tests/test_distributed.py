@@ -297,6 +297,28 @@ def test_a_killed_shard_is_reported_and_comes_back_from_the_last_checkpoint(
 
 
 @pytest.mark.slow
+def test_a_shard_killed_at_the_end_is_waited_for_and_the_books_balance(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    def kill_shard(record: dict[str, float]) -> None:
+        if record["episode"] == 6:  # the last: the run ends before it could notice
+            os.kill(workers("ReplayShard")[0], signal.SIGKILL)
+
+    with caplog.at_level(logging.WARNING, logger="pe_ddpg"):
+        result = train(preset("default", **FAST, episodes=6), out=tmp_path / "run", progress=False,
+                       on_episode=kill_shard)
+    back = [m for m in caplog.messages if " is back, with " in m]
+    assert len(back) == 1 and not any("could not be accounted for" in m for m in caplog.messages), caplog.messages
+    metrics = result.metrics
+    assert metrics["inserts"] == metrics["stored"] + metrics["overwritten"] + metrics["lost"] > 0
+    lost = int(back[0].split("; the ")[1].split()[0])
+    assert metrics["lost"] == lost and metrics["overwritten"] == 0
+    # The last checkpoint holds the restored shard itself, not a copy of the one before: it balances too.
+    final = read_checkpoint(latest_checkpoint(tmp_path / "run" / "checkpoints"))  # type: ignore[arg-type]
+    assert final.episodes_done == 6 and final.counters["lost"] == lost
+    assert final.counters["inserts"] == sum(len(buffer) for buffer in final.buffers) + lost
+
+
+@pytest.mark.slow
 def test_actors_store_n_step_transitions(tmp_path: Path) -> None:
     # Count: state t, reward t + 1, truncated at 10 steps; each stored row can be checked on its own.
     config = preset("default", **{**FAST, "env_id": "toy_envs:PeDdpgTest/Count-v0", "max_episode_steps": None,

@@ -283,6 +283,26 @@ class ShardedReplay:
             lost = self.ledger.started(k, status.incarnation, status.restored)
             self._back(k, status, "is back", f"; the {lost} it had taken since that checkpoint are lost")
 
+    def recover(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` seconds until every shard serves, restoring those that restarted as :meth:`check`
+        does, those restarted unseen (Ray brought them back between two calls) included; True when all serve.
+
+        For the end of a run: a shard killed shortly before it would otherwise go into the last checkpoint as its
+        previous checkpoint's copy, and the run's books could not be read."""
+        deadline = time.monotonic() + timeout
+        for k, status in enumerate(self.statuses()):
+            if not self.up[k]:
+                continue
+            if status is None:
+                self._down(k, f"no answer within {self.timeout:g} s")
+            elif status.incarnation != self._status(k).incarnation:
+                self._down(k, "it was restarted")
+        while True:
+            self.check()
+            if all(self.up) or time.monotonic() >= deadline:
+                return all(self.up)
+            time.sleep(_PROBE_INTERVAL / 10)
+
     def snapshots(self) -> list[SavedShard | None]:
         """Every serving shard's buffer (None for shards that are down or do not answer in time)."""
         refs = {k: handle.snapshot.remote() for k, handle in enumerate(self.handles) if self.up[k]}

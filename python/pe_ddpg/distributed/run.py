@@ -244,6 +244,8 @@ class _Run:
                 self._take_reports(wait=0.0 if busy else _IDLE_WAIT)
                 self.router.poll()
                 self.limiter.inserts = self.ledger.inserted  # one count of the inserts: the ledger's
+            with self.learner.lock:  # a shard killed near the end is waited for: the last checkpoint holds its own
+                self.replay.recover(config.remote_timeout)
             self._save_checkpoint()
             self.accounts = self._accounts()
         except KeyboardInterrupt:
