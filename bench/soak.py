@@ -250,6 +250,12 @@ def summary(result: dict[str, Any]) -> str:
     metrics, options = result["metrics"], result["options"]
     counted = {key: metrics.get(key, math.nan) for key in ("inserts", "stored", "overwritten", "lost")}
     balanced = counted["inserts"] == counted["stored"] + counted["overwritten"] + counted["lost"]
+    if any(map(math.isnan, counted.values())):  # a shard was down at the end: its counts are missing
+        transitions = f"{int(counted['inserts'])} inserted; NOT accounted for: a shard was down when the run ended"
+    else:
+        transitions = (f"{int(counted['inserts'])} inserted = {int(counted['stored'])} stored + "
+                       f"{int(counted['overwritten'])} overwritten + {int(counted['lost'])} lost with a dead shard: "
+                       f"{'balanced' if balanced else 'NOT balanced'}")
     calls = {key[len("calls_"):]: int(value) for key, value in metrics.items() if key.startswith("calls_")}
     kinds = [fault["fault"] if fault["fault"] != "kill" else f"kill {fault['target']}" for fault in result["faults"]]
     first, last = result["first_tenth_return"], result["last_tenth_return"]
@@ -265,12 +271,7 @@ def summary(result: dict[str, Any]) -> str:
         "| faults | " + ", ".join(f"{kinds.count(k)} {k}" for k in sorted(set(kinds))) + " |",
         f"| return, first tenth of episodes | {first['mean']:.1f} +- {first['half_width']:.1f} (n={first['n']}) |",
         f"| return, last tenth of episodes | {last['mean']:.1f} +- {last['half_width']:.1f} (n={last['n']}) |",
-        "| transitions | " + (
-            f"{int(counted['inserts'])} inserted = {int(counted['stored'])} stored + "
-            f"{int(counted['overwritten'])} overwritten + {int(counted['lost'])} lost with a dead shard: "
-            f"{'balanced' if balanced else 'NOT balanced'}" if not any(map(math.isnan, counted.values())) else
-            f"{int(counted['inserts'])} inserted; NOT accounted for: a shard was down when the run ended")
-        + f"; {int(metrics.get('lost_in_transit', 0))} lost in transit |",
+        f"| transitions | {transitions}; {int(metrics.get('lost_in_transit', 0))} lost in transit |",
         "| remote calls | " + (", ".join(f"{key} {value}" for key, value in sorted(calls.items())) or "none failed")
         + " |",
         f"| processes of the cluster left after it ended | {result['processes_left']} "

@@ -283,9 +283,9 @@ class ShardedReplay:
             lost = self.ledger.started(k, status.incarnation, status.restored)
             self._back(k, status, "is back", f"; the {lost} it had taken since that checkpoint are lost")
 
-    def recover(self, timeout: float) -> bool:
+    def recover(self, timeout: float) -> None:
         """Wait up to ``timeout`` seconds until every shard serves, restoring those that restarted as :meth:`check`
-        does, those restarted unseen (Ray brought them back between two calls) included; True when all serve.
+        does, those restarted unseen (Ray brought them back between two calls) included.
 
         For the end of a run: a shard killed shortly before it would otherwise go into the last checkpoint as its
         previous checkpoint's copy, and the run's books could not be read."""
@@ -300,7 +300,7 @@ class ShardedReplay:
         while True:
             self.check()
             if all(self.up) or time.monotonic() >= deadline:
-                return all(self.up)
+                return
             time.sleep(_PROBE_INTERVAL / 10)
 
     def snapshots(self) -> list[SavedShard | None]:
