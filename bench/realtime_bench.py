@@ -1,7 +1,7 @@
 """Real-time control (issue 24): does the control loop keep its period while the learner runs beside it, and what
 does that buy against Algorithm 1's sequential updates on a plant that does not wait?
 
-Two parts, each run one at a time on an otherwise idle machine (they measure wall-clock timing):
+Three parts, each run one at a time on an otherwise idle machine (they measure wall-clock timing):
 
 1. ``bars``: 100 Hz Pendulum-v1 (``--realtime 0.01``), default preset (400-300 networks, batch 256). Rounds
    alternate the learner alone (the background learner on a buffer of 10,000 transitions, no control loop, for
@@ -9,13 +9,17 @@ Two parts, each run one at a time on an otherwise idle machine (they measure wal
    each). Per round: the p99 of |achieved period - 10 ms| and the late steps per 1,000 over the run's steps, and
    the learner's updates per second over the episodes after its first (learning starts 1 s into the first).
    Bars: p99 <= 1 ms, <= 1 late step per 1,000, updates/s >= 0.9x alone (medians over rounds).
-2. ``compare``: sequential (Algorithm 1 on the plant: each step waits for its update) against asynchronous, on
+2. ``jitter``: what the p99 of part 1 is made of. Rounds alternate 100 Hz Pendulum-v1 driven alone (random
+   actions) and beside the background learner of part 1 (acting with its copy of the actor), ``--jitter-seconds``
+   each. Per case: the host's steal, the p99 error, and each wait's lateness split into how late the engine's
+   wait ended (the OS and the hypervisor) and the time Python then took to get the GIL back (the learner).
+3. ``compare``: sequential (Algorithm 1 on the plant: each step waits for its update) against asynchronous, on
    real-time Pendulum at 20 Hz and 100 Hz, minibatch 64, 256 and 1024 (the update's cost), 5 seeds each, the same
    plant time for every run (``--plant-seconds``; an episode is 10 s at any rate): return against plant time,
    the achieved period and the late steps. Each run is a run folder under OUT/compare/; finished runs are kept,
    an unfinished one is done again from its start (timing is not resumable), so the part can stop and go on.
 
-    python bench/realtime_bench.py [--parts bars,compare] [--quick] [--out bench/results]
+    python bench/realtime_bench.py [--parts bars,jitter,compare] [--quick] [--out bench/results]
 
 Each part writes realtime_<part>.json; the summary, realtime.md (and realtime_compare.png), is rebuilt from every
 JSON present. Returns are Pendulum's cost per 1/20 s scaled to the rate (pe_ddpg.realtime.task_at_rate), so they
@@ -27,10 +31,13 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import shutil
 import statistics
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +46,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # this folder's modules, however it is loaded
 from machine import describe, host_steal
 
-PARTS = ("bars", "compare")
+PARTS = ("bars", "jitter", "compare")
 RATES = (20, 100)
 BATCHES = (64, 256, 1024)
 MODES = ("sequential", "async")
@@ -49,9 +56,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--parts", default=",".join(PARTS), help="comma-separated, of " + ", ".join(PARTS))
     parser.add_argument("--quick", action="store_true", help="tiny budgets: checks that it runs")
-    parser.add_argument("--rounds", type=int, default=3, help="bars: rounds of (learner alone, real-time run)")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="bars and jitter: rounds of their two cases, alternated")
     parser.add_argument("--bar-episodes", type=int, default=6, help="bars: episodes per real-time run")
     parser.add_argument("--alone-seconds", type=float, default=20.0, help="bars: seconds of the learner alone")
+    parser.add_argument("--jitter-seconds", type=float, default=20.0,
+                        help="jitter: seconds of plant time per case (alone, beside the learner) and round")
     parser.add_argument("--plant-seconds", type=float, default=150.0, help="compare: plant time per run")
     parser.add_argument("--seeds", type=int, default=5, help="compare: seeds 0 .. N-1")
     parser.add_argument("--rates", default=",".join(map(str, RATES)), help="compare: control rates in Hz")
@@ -65,7 +75,8 @@ def main() -> None:
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
     for part in parts:
-        result = measure_bars(options) if part == "bars" else measure_compare(options, out / "compare")
+        result = (measure_bars(options) if part == "bars" else measure_jitter(options) if part == "jitter"
+                  else measure_compare(options, out / "compare"))
         (out / f"realtime_{part}.json").write_text(json.dumps(result, indent=1) + "\n")
     summary = summarize(out)
     (out / "realtime.md").write_text(summary)
@@ -83,8 +94,10 @@ def plant_config(hz: float, episodes: int, quick: bool, **changes: Any) -> Any:
 
 # ---------------------------------------------------------------- 1. the bars
 
-def learner_alone(config: Any, seconds: float) -> float:
-    """Updates per second of the background learner with no control loop, from a buffer of random transitions."""
+@contextmanager
+def learner_beside(config: Any) -> Iterator[Any]:
+    """The background learner running on a buffer of 10,000 random transitions, past its first updates' warm-up
+    (as a run's first episode is), with the run's torch settings, for the block."""
     import torch
     from pe_ddpg.agent import Agent, torch_settings
     from pe_ddpg.buffers import make_buffer
@@ -104,10 +117,16 @@ def learner_alone(config: Any, seconds: float) -> float:
                                     batch_size=config.batch_size, learning_starts=1)
         with learner.running():
             learner.step_taken(count)
-            time.sleep(1.0)  # past the first updates' warm-up, as a run's first episode is
-            start, updates = time.perf_counter(), learner.updates
-            time.sleep(seconds)
-            return (learner.updates - updates) / (time.perf_counter() - start)
+            time.sleep(1.0)
+            yield learner
+
+
+def learner_alone(config: Any, seconds: float) -> float:
+    """Updates per second of the background learner with no control loop."""
+    with learner_beside(config) as learner:
+        start, updates = time.perf_counter(), learner.updates
+        time.sleep(seconds)
+        return (learner.updates - updates) / (time.perf_counter() - start)
 
 
 def realtime_run(config: Any, folder: Path) -> dict[str, Any]:
@@ -150,7 +169,74 @@ def measure_bars(options: argparse.Namespace) -> dict[str, Any]:
             "command": "python bench/realtime_bench.py --parts bars" + (" --quick" if options.quick else "")}
 
 
-# ---------------------------------------------------------------- 2. the comparison
+# ---------------------------------------------------------------- 2. where the timing error comes from
+
+class LatenessClock:
+    """The default clock (WallClock's wait, in the engine without the GIL), keeping for every wait how late it
+    ended in the engine and how late Python had the thread back: the first is the OS's and the hypervisor's
+    doing (a sleep that woke past its moment, a busy-wait that lost its core), the rest is the wait for the GIL."""
+
+    def __init__(self) -> None:
+        from pe_ddpg.realtime import WallClock
+
+        self.spin = WallClock().spin
+        self.in_engine: list[float] = []
+        self.back_in_python: list[float] = []
+
+    def now(self) -> float:
+        return time.perf_counter()
+
+    def sleep_until(self, deadline: float) -> None:
+        from pe_ddpg._core import precise_wait
+
+        self.in_engine.append(precise_wait(deadline - time.perf_counter(), self.spin))
+        self.back_in_python.append(time.perf_counter() - deadline)
+
+
+def plant_lateness(seconds: float, learner: Any = None) -> dict[str, Any]:
+    """100 Hz Pendulum-v1 driven for ``seconds``, by the learner's acting copy of the actor or, without one, by
+    random actions: its timing, and the p99 of each wait's lateness in the engine and of the time taken after it."""
+    from pe_ddpg.realtime import RealTime, task_at_rate
+
+    clock = LatenessClock()
+    plant = RealTime(task_at_rate("Pendulum-v1", 100), clock=clock)
+    rng = np.random.default_rng(0)
+    obs, _ = plant.reset(seed=0)
+    with host_steal() as steal:
+        end = time.perf_counter() + seconds
+        while time.perf_counter() < end:
+            action = learner.act(obs) if learner is not None else rng.uniform(-1, 1, 1).astype(np.float32)
+            obs, _, terminated, truncated, _ = plant.step(action)
+            if terminated or truncated:
+                obs, _ = plant.reset()
+    plant.close()
+    timing = plant.timing.summary()
+    in_engine, back = np.array(clock.in_engine), np.array(clock.back_in_python)
+    return {"steps": plant.timing.steps, "p99_error_ms": 1e3 * timing.p99_error,
+            "late_per_1000": timing.late_per_1000, "p99_wait_late_ms": 1e3 * float(np.quantile(in_engine, 0.99)),
+            "p99_gil_ms": 1e3 * float(np.quantile(back - in_engine, 0.99)),
+            **({"host_steal_percent": steal[0]} if steal else {})}
+
+
+def measure_jitter(options: argparse.Namespace) -> dict[str, Any]:
+    config = plant_config(100, 1, options.quick)
+    seconds = 2.0 if options.quick else options.jitter_seconds
+    rounds: list[dict[str, Any]] = []
+
+    def beside_the_learner() -> dict[str, Any]:
+        with learner_beside(config) as learner:
+            return plant_lateness(seconds, learner)
+
+    cases = [("plant alone", lambda: plant_lateness(seconds)), ("beside the learner", beside_the_learner)]
+    for index in range(1 if options.quick else options.rounds):
+        for name, case in cases if index % 2 == 0 else cases[::-1]:
+            rounds.append({"round": index, "case": name, **case()})
+            print(f"jitter round {index}: {rounds[-1]}", file=sys.stderr)
+    return {"machine": describe(), "seconds": seconds, "rounds": rounds,
+            "command": "python bench/realtime_bench.py --parts jitter" + (" --quick" if options.quick else "")}
+
+
+# ---------------------------------------------------------------- 3. the comparison
 
 def case_name(hz: int, batch: int, mode: str, seed: int) -> str:
     return f"{hz}hz_batch{batch}_{mode}_seed{seed:02d}"
@@ -227,12 +313,29 @@ def summarize(out: Path) -> str:
             + "| ---: " * (8 if stealing else 7) + "|\n" + per_round
             + ("\n\nHost steal: the share of the machine's processor time that its hypervisor gave to other guests "
                "during the round's real-time run (/proc/stat)." if stealing else ""))
+    if "jitter" in found:
+        sections.append(jitter_section(found["jitter"]))
     if "compare" in found:
         compare = found["compare"]
         sections.append(compare_section(compare))
         figure(compare, out / "realtime_compare.png")
         sections.append("![return against plant time](realtime_compare.png)")
     return "\n\n".join(sections) + "\n"
+
+
+def jitter_section(jitter: dict[str, Any]) -> str:
+    rows = "\n".join(
+        f"| {r['round']} | {r['case']} | {r.get('host_steal_percent', math.nan):.1f} | {r['p99_error_ms']:.3f} | "
+        f"{r['p99_wait_late_ms']:.3f} | {r['p99_gil_ms']:.3f} | {r['late_per_1000']:.2f} | {r['steps']} |"
+        for r in jitter["rounds"])
+    return (f"## 2. Where the timing error comes from ({jitter['machine']}; {jitter['seconds']:g} s of 100 Hz "
+            f"Pendulum-v1 per case; `{jitter['command']}`)\n\n"
+            "The plant alone (random actions) and beside the default preset's background learner (acting with its "
+            "copy of the actor), alternated. Each wait's lateness is split in two: how late the engine's wait ended "
+            "(the OS's and the hypervisor's doing: a sleep that woke past its moment, a busy-wait that lost its "
+            "core) and the time Python then took to have the thread back (the wait for the GIL).\n\n"
+            "| round | case | host steal (%) | p99 error (ms) | p99 late in the wait (ms) | p99 getting the GIL "
+            "back (ms) | late / 1000 | steps |\n" + "| ---: " * 8 + "|\n" + rows)
 
 
 def compare_section(compare: dict[str, Any]) -> str:
@@ -254,7 +357,7 @@ def compare_section(compare: dict[str, Any]) -> str:
                             f"{statistics.median(max(run['period_p99_ms']) for run in seeds):.2f} | "
                             f"{statistics.median(statistics.mean(run['late_per_1000']) for run in seeds):.1f} | "
                             f"{updates:.0f} |")
-    return (f"## 2. Sequential against asynchronous ({compare['machine']}; {compare['episodes']} episodes = "
+    return (f"## 3. Sequential against asynchronous ({compare['machine']}; {compare['episodes']} episodes = "
             f"{compare['episodes'] * compare['plant_seconds_per_episode']:.0f} s of plant time per run; "
             f"`{compare['command']}`)\n\n"
             "| Hz | batch | learner | seeds | return of the last 3 episodes, mean [95% bootstrap] | median period "

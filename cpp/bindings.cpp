@@ -550,11 +550,11 @@ PYBIND11_MODULE(_core, m) {
           throw py::value_error("spin must be a number of seconds in [0, a week], got " +
                                 py::repr(py::float_(spin)).cast<std::string>());
         py::gil_scoped_release release;
-        pe_ddpg::precise_wait(seconds, spin);
+        return pe_ddpg::precise_wait(seconds, spin);
       },
       py::arg("seconds"), py::arg("spin"),
       "Return after `seconds` (at once if not above 0): sleep until `spin` seconds before, then busy-wait; "
-      "without the GIL.");
+      "without the GIL. Returns how many seconds after that moment the wait ended.");
 
   py::class_<Batch>(m, "Batch")
       .def_readonly("obs", &Batch::obs)

@@ -5,6 +5,7 @@
 #pragma once
 
 #include <chrono>
+#include <cmath>
 #include <thread>
 
 #if defined(__x86_64__) || defined(__i386__) || defined(_M_X64) || defined(_M_IX86)
@@ -19,18 +20,26 @@
 namespace pe_ddpg {
 
 // Returns `seconds` after the call, or just after that; at once for a duration that is not above zero. `spin` is
-// how long before the moment the sleep ends and the busy-wait begins (not below zero).
-inline void precise_wait(double seconds, double spin) {
+// how long before the moment the sleep ends and the busy-wait begins (not below zero). The result is how long
+// after the moment it returned, in seconds (for a moment already past, how long ago that was): what the OS and,
+// on a virtual machine, the hypervisor added to the wait, a sleep that woke past the moment or a busy-wait that
+// lost its core.
+inline double precise_wait(double seconds, double spin) {
   using Clock = std::chrono::steady_clock;
   using Seconds = std::chrono::duration<double>;
   const Clock::time_point start = Clock::now();
-  if (!(seconds > 0.0)) return;
+  if (!(seconds > 0.0)) return std::isnan(seconds) ? 0.0 : -seconds;  // a moment already past: at once
   const auto deadline = start + std::chrono::duration_cast<Clock::duration>(Seconds(seconds));
   if (seconds > spin) {
     std::this_thread::sleep_until(deadline - std::chrono::duration_cast<Clock::duration>(Seconds(spin)));
   }
   // The hint tells the core this is a wait: a hyperthread sibling (the learner's, say) keeps more of the core.
-  while (Clock::now() < deadline) PE_DDPG_SPIN_HINT();
+  Clock::time_point now = Clock::now();
+  while (now < deadline) {
+    PE_DDPG_SPIN_HINT();
+    now = Clock::now();
+  }
+  return Seconds(now - deadline).count();
 }
 
 }  // namespace pe_ddpg

@@ -34,7 +34,7 @@ def test_host_steal_is_a_share_of_the_blocks_processor_time_or_nothing_where_it_
 
 
 @pytest.mark.slow
-def test_the_realtime_bench_runs_both_parts_and_resumes_the_comparison(tmp_path: Path) -> None:
+def test_the_realtime_bench_runs_every_part_and_resumes_the_comparison(tmp_path: Path) -> None:
     command = [sys.executable, str(ROOT / "bench" / "realtime_bench.py"), "--quick", "--rates", "100",
                "--batches", "64,256", "--out", str(tmp_path)]
     proc = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=ROOT)
@@ -45,12 +45,19 @@ def test_the_realtime_bench_runs_both_parts_and_resumes_the_comparison(tmp_path:
     assert bars["median"]["alone_updates_per_second"] > 0
     if Path("/proc/stat").exists():
         assert 0.0 <= bars["rounds"][0]["host_steal_percent"] <= 100.0
+    jitter = json.loads((tmp_path / "realtime_jitter.json").read_text())
+    assert [r["case"] for r in jitter["rounds"]] == ["plant alone", "beside the learner"]
+    for case in jitter["rounds"]:
+        assert case["steps"] > 100 and case["p99_wait_late_ms"] >= 0.0
+        # The whole error includes the wait's lateness; what Python adds after the wait is never below zero.
+        assert case["p99_gil_ms"] >= 0.0 and case["p99_error_ms"] >= 0.0
     compare = json.loads((tmp_path / "realtime_compare.json").read_text())
     assert sorted(compare["runs"]) == [f"100hz_batch{batch}_{mode}_seed00" for batch in (256, 64)
                                        for mode in ("async", "sequential")]
     assert all(len(run["returns"]) == compare["episodes"] for run in compare["runs"].values())
     table = (tmp_path / "realtime.md").read_text()
-    assert "## 1. The bars" in table and "## 2. Sequential against asynchronous" in table
+    assert "## 1. The bars" in table and "## 2. Where the timing error comes from" in table
+    assert "## 3. Sequential against asynchronous" in table
     assert table.strip() in proc.stdout and (tmp_path / "realtime_compare.png").stat().st_size > 1000
     # Finished runs are kept: the comparison again does no run (and says none).
     stamps = {path: path.stat().st_mtime_ns for path in (tmp_path / "compare").glob("*/episodes.csv")}

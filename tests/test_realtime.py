@@ -309,11 +309,14 @@ def test_the_engines_precise_wait_waits_and_refuses_what_it_cannot() -> None:
     from pe_ddpg._core import precise_wait
 
     started = time.perf_counter()
-    precise_wait(0.02, 0.005)
-    assert time.perf_counter() - started >= 0.02  # never early (how late is the benchmark's to measure)
+    late = precise_wait(0.02, 0.005)
+    elapsed = time.perf_counter() - started
+    assert elapsed >= 0.02  # never early (how late is the benchmark's to measure)
+    # What it reports is measured inside the call, so no more than the caller measures after it.
+    assert late >= 0.0 and 0.02 + late <= elapsed + 1e-6
     started = time.perf_counter()
-    precise_wait(-1.0, 0.001)
-    precise_wait(0.0, 0.0)
+    assert precise_wait(-1.0, 0.001) == 1.0  # a moment a second ago: at once, a second late
+    assert precise_wait(0.0, 0.0) == 0.0
     assert time.perf_counter() - started < 5.0  # at once (the bound only catches a wait for the absolute value)
     for seconds, spin, message in ((math.nan, 0.001, "seconds must be a number up to a week, got nan"),
                                    (1e9, 0.001, "seconds must be a number up to a week"),

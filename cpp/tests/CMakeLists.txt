@@ -5,7 +5,8 @@
 find_package(Threads REQUIRED)
 option(PE_DDPG_TESTS_WERROR "Fail the test build on any compiler warning" ON)
 
-set(PE_DDPG_TEST_NAMES sum_tree rng memory transition_store sampler order_tree rank_sampler replay_buffer)
+set(PE_DDPG_TEST_NAMES sum_tree rng memory transition_store sampler order_tree rank_sampler replay_buffer
+    precise_wait)
 foreach(name IN LISTS PE_DDPG_TEST_NAMES)
   add_executable(test_${name} test_${name}.cpp)
   target_link_libraries(test_${name} PRIVATE pe_ddpg_engine Threads::Threads)

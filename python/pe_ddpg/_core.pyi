@@ -123,6 +123,10 @@ class ReplayBuffer(_Buffer):
     def sample_at(self, positions: _Floats, beta: float = 0.4) -> Batch:
         """The transitions at positions in [0, 1) of the sampling distribution, instead of drawn ones."""
 
-def precise_wait(seconds: float, spin: float) -> None:
+def precise_wait(seconds: float, spin: float) -> float:
     """Return ``seconds`` after the call (at once if not above 0): the OS's sleep until ``spin`` seconds before,
-    then a busy-wait on the steady clock; without the GIL. ValueError for NaN or more than a week."""
+    then a busy-wait on the steady clock; without the GIL. ValueError for NaN or more than a week.
+
+    Returns how many seconds after that moment the wait ended (for a moment already past, how long ago it was),
+    on the engine's clock: the lateness the OS and the hypervisor caused, apart from the time a thread then takes
+    to get the GIL back."""
