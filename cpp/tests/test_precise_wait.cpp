@@ -1,6 +1,5 @@
 // precise_wait: never returns before its moment, and says how long after it it returned.
 #include <chrono>
-#include <cmath>
 #include <limits>
 
 #include "check.hpp"
@@ -11,7 +10,7 @@ using Clock = std::chrono::steady_clock;
 double seconds_since(Clock::time_point start) { return std::chrono::duration<double>(Clock::now() - start).count(); }
 
 TEST(returns_at_the_moment_or_after_and_reports_how_long_after) {
-  for (const double spin : {0.0, 0.002, 1.0}) {  // sleep then spin; sleep only; spin only
+  for (const double spin : {0.0, 0.002, 1.0}) {  // sleep only; sleep then spin; spin only
     const Clock::time_point start = Clock::now();
     const double late = pe_ddpg::precise_wait(0.005, spin);
     const double elapsed = seconds_since(start);
