@@ -85,7 +85,9 @@ say "repaired to $(basename "$wheel"): the licence and typing files in it, no li
 
 # 4. Installed with no compiler, the fast tier from outside the tree.
 "$PYTHON" -m venv "$WORK/venv"
-# (--no-compile: byte-compiling torch's files would take longer than installing them; imports compile what runs.)
+# (--no-compile: byte-compiling torch's files would take longer than installing them; imports compile what runs,
+# once, PYTHONDONTWRITEBYTECODE being unset.)
+unset PYTHONDONTWRITEBYTECODE
 CC=false CXX=false "$WORK/venv/bin/pip" install -q --no-compile --only-binary pe-ddpg -c "$ROOT/requirements/cpu.txt" \
   "pe-ddpg[test] @ file://$wheel"
 cd "$WORK/outside"

@@ -26,6 +26,8 @@ VENV=${PE_DDPG_ASAN_VENV:-$ROOT/build/asan-venv}
 BUILD=${PE_DDPG_ASAN_BUILD:-$ROOT/build/asan}
 PYTHON=${PYTHON:-python3}
 export CMAKE_BUILD_PARALLEL_LEVEL=${CMAKE_BUILD_PARALLEL_LEVEL:-2}
+# The venv's imports write the bytecode they compile (see --no-compile below), whatever the caller's environment.
+unset PYTHONDONTWRITEBYTECODE
 
 clean=0
 pytest_args=()
@@ -77,7 +79,8 @@ if [[ ! -x $VENV/bin/python ]] || ! cmp -s "$SCRATCH/stamp.txt" "$VENV/pe_ddpg-r
   step "creating $VENV"
   rm -rf "$VENV"
   "$PYTHON" -m venv "$VENV"
-  # --no-compile: byte-compiling torch's files would take longer than installing them; imports compile what runs.
+  # --no-compile: byte-compiling torch's files would take longer than installing them; imports compile what runs
+  # (once: PYTHONDONTWRITEBYTECODE is unset above).
   "$VENV/bin/python" -m pip install --quiet --no-compile -r "$SCRATCH/requirements.txt" -c "$SCRATCH/constraints.txt"
   cp "$SCRATCH/stamp.txt" "$VENV/pe_ddpg-requirements.txt"
   echo "venv ready in $(seconds "$started") s"
