@@ -3,6 +3,9 @@ batch holds (shapes, dtypes, contents, fresh arrays), and the accepted input for
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pe_ddpg
 import pytest
@@ -62,6 +65,23 @@ def test_package_exports():
     assert pe_ddpg.ReplayBuffer is ReplayBuffer
     assert pe_ddpg.Batch is Batch
     assert issubclass(BufferFileError, ValueError)
+    for name in pe_ddpg.__all__:  # every public name resolves, and dir() lists it
+        assert getattr(pe_ddpg, name) is not None and name in dir(pe_ddpg)
+    with pytest.raises(AttributeError, match="has no attribute 'PrioritisedReplayBuffer'"):
+        pe_ddpg.PrioritisedReplayBuffer  # noqa: B018
+
+
+def test_the_buffers_and_the_replay_shards_import_without_torch():
+    # A fresh interpreter: this one has imported torch already.
+    code = ("import sys; from pe_ddpg import PrioritizedReplayBuffer, Config; import pe_ddpg.distributed.shard; "
+            "PrioritizedReplayBuffer(8, 3, 1); print(sorted(m for m in ('torch', 'gymnasium') if m in sys.modules))")
+    found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert found.stdout.strip() == "[]", found.stdout
+    # A submodule imported before its function is asked for (`train`, `evaluate`) leaves the function exported.
+    code = ("import types, pe_ddpg.train, pe_ddpg.evaluate; from pe_ddpg import train, evaluate; "
+            "print([isinstance(f, types.FunctionType) for f in (train, evaluate, pe_ddpg.train)])")
+    found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert found.stdout.strip() == "[True, True, True]", found.stdout
 
 
 @pytest.mark.parametrize("kind", KINDS)
