@@ -440,7 +440,7 @@ def figure(learning: dict[str, Any], path: Path) -> None:
     by_time.set_xlabel("wall seconds since the first episode")
     by_steps.set_xlabel("environment steps")
     by_time.set_ylabel("episode return")
-    by_time.legend()
+    by_time.legend(loc="best")
     fig.suptitle(f"Pendulum-v1, default preset, {learning['seeds']} seeds each")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -403,7 +403,7 @@ def figure(compare: dict[str, Any], path: Path) -> None:
                 axes.set_xlabel("plant time (s)")
             if column == 0:
                 axes.set_ylabel("episode return")
-    grid[0][0].legend(fontsize=8)
+    grid[0][0].legend(loc="best", fontsize=8)
     fig.suptitle("Real-time Pendulum-v1, default preset: mean over seeds, band from the lowest to the highest seed")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

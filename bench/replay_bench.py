@@ -906,7 +906,7 @@ def plot(result: dict[str, Any], path: Path) -> bool:
                 ax.set_ylabel("µs per training step")
             if i == len(shapes) - 1:
                 ax.set_xlabel("capacity")
-    axes[0][0].legend(fontsize=8)
+    axes[0][0].legend(loc="best", fontsize=8)
     fig.suptitle("sample(B) → update_priorities(B) → add(1): median, IQR bars", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -339,7 +339,7 @@ def _plot_task(path: Path, task: str, by_variant: Mapping[str, Mapping[int, RunS
     axes.set_ylabel("episode return")
     axes.set_title(f"{task}\nreturn of the latest episode: mean over seeds, 95% bootstrap interval")
     axes.grid(alpha=0.3)
-    axes.legend()
+    axes.legend(loc="best")  # named: a default "best" warns when placing it takes over 1 s (a busy machine)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)

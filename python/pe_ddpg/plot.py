@@ -183,7 +183,7 @@ def learning_curves(paths: Sequence[str | os.PathLike[str]], *, x: XAxis = "epis
     axes.set_title(title, fontsize=10)
     axes.set_ylabel("return")
     axes.grid(alpha=0.3)
-    axes.legend(fontsize=8)
+    axes.legend(loc="best", fontsize=8)  # named: a default "best" warns when placing it takes over 1 s
     if period_axes is not None:
         period_axes.set_ylabel("period (ms)")
         period_axes.set_title("achieved control period per episode: median (solid), p99 (dotted); target dashed",

@@ -288,7 +288,7 @@ def _plot_curves(path: Path, curves: dict[str, np.ndarray], title: str, ylabel: 
     axes.set_ylabel(ylabel)
     axes.set_title(title)
     axes.grid(alpha=0.3)
-    axes.legend()
+    axes.legend(loc="best")  # named: a default "best" warns when placing it takes over 1 s (a busy machine)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
