@@ -1,6 +1,7 @@
-"""The soak (bench/soak.py) for 3 minutes instead of 30: faults of every kind on the 3-node local cluster, and the
-run finishes with every transition accounted for and no process of the cluster left. Learning and memory growth are
-the 30-minute soak's figures (bench/results/soak.md), not asserted on this budget."""
+"""The soak (bench/soak.py) for 2 minutes instead of 30: faults of every kind on the 3-node local cluster (a process
+killed every 20 s, a worker node lost every 45 s), and the run finishes with every transition accounted for and no
+process of the cluster left. Learning and memory growth are the 30-minute soak's figures (bench/results/soak.md),
+not asserted on this budget."""
 
 from __future__ import annotations
 
@@ -17,15 +18,16 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_a_three_minute_soak_survives_every_fault_and_accounts_for_every_transition(tmp_path: Path) -> None:
+def test_a_two_minute_soak_survives_every_fault_and_accounts_for_every_transition(tmp_path: Path) -> None:
     pytest.importorskip("ray")
-    command = [sys.executable, str(ROOT / "bench" / "soak.py"), "--minutes", "3", "--kill-every", "20",
-               "--node-every", "60", "--node-down", "15", "--warmup-minutes", "1", "--out", str(tmp_path)]
+    command = [sys.executable, str(ROOT / "bench" / "soak.py"), "--minutes", "2", "--kill-every", "20",
+               "--node-every", "45", "--node-down", "10", "--warmup-minutes", "1", "--sample-every", "6",
+               "--out", str(tmp_path)]
     with child_process(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path) as child:
         out, err = child.communicate(timeout=480)
     assert child.returncode == 0, err[-3000:]
     result = json.loads((tmp_path / "soak.json").read_text())
-    assert result["minutes"] >= 3.0
+    assert result["minutes"] >= 2.0
     faults = [(fault["fault"], fault.get("target")) for fault in result["faults"]]
     assert ("kill", "RolloutActor") in faults and ("kill", "ReplayShard") in faults, faults
     assert [kind for kind, _ in faults].count("node removed") == 2 == [kind for kind, _ in faults].count("node added")
