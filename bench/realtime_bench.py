@@ -293,14 +293,16 @@ def summarize(out: Path) -> str:
         checks = [("p99 of |achieved period - 10 ms|", f"{median['p99_error_ms']:.3f} ms", "<= 1 ms",
                    median["p99_error_ms"] <= 1.0),
                   ("late steps per 1,000", f"{median['late_per_1000']:.2f}", "<= 1", median["late_per_1000"] <= 1.0),
-                  ("learner updates/s, beside the loop / alone",
-                   f"{median['updates_per_second']:.1f} / {median['alone_updates_per_second']:.1f} = "
+                  # Each round's two contenders ran side by side: the bar is the median of the rounds' ratios,
+                  # which the medians of either column need not give (the machine's pace drifts between rounds).
+                  ("learner updates/s, beside the loop / alone (the rounds' ratios)",
                    f"{median['updates_ratio']:.2f}x", ">= 0.9x", median["updates_ratio"] >= 0.9)]
         rows = "\n".join(f"| {name} | {value} | {bar} | {'met' if met else 'NOT met'} |"
                          for name, value, bar, met in checks)
         per_round = "\n".join(
             f"| {index} | {r['p99_error_ms']:.3f} | {r['late_per_1000']:.2f} | {r['period_median_ms']:.4f} | "
-            f"{r['period_max_ms']:.2f} | {r['updates_per_second']:.1f} | {r['alone_updates_per_second']:.1f} |"
+            f"{r['period_max_ms']:.2f} | {r['updates_per_second']:.1f} | {r['alone_updates_per_second']:.1f} | "
+            f"{r['updates_per_second'] / r['alone_updates_per_second']:.2f}x |"
             + (f" {r['host_steal_percent']:.1f} |" if "host_steal_percent" in r else "")
             for index, r in enumerate(bars["rounds"]))
         stealing = all("host_steal_percent" in r for r in bars["rounds"])
@@ -309,8 +311,8 @@ def summarize(out: Path) -> str:
             f"medians of {len(bars['rounds'])} rounds of {bars['episodes']} episodes; `{bars['command']}`)\n\n"
             "| measure | median | bar | |\n| --- | ---: | --- | --- |\n" + rows
             + "\n\n| round | p99 error (ms) | late / 1000 | median period (ms) | max period (ms) | updates/s | "
-              "alone updates/s |" + (" host steal (%) |" if stealing else "") + "\n"
-            + "| ---: " * (8 if stealing else 7) + "|\n" + per_round
+              "alone updates/s | ratio |" + (" host steal (%) |" if stealing else "") + "\n"
+            + "| ---: " * (9 if stealing else 8) + "|\n" + per_round
             + ("\n\nHost steal: the share of the machine's processor time that its hypervisor gave to other guests "
                "during the round's real-time run (/proc/stat)." if stealing else ""))
     if "jitter" in found:
