@@ -65,6 +65,7 @@ def test_package_exports():
     assert pe_ddpg.ReplayBuffer is ReplayBuffer
     assert pe_ddpg.Batch is Batch
     assert issubclass(BufferFileError, ValueError)
+    assert set(pe_ddpg.__all__) == {"__version__", *pe_ddpg._HOMES}  # each public name has its module
     for name in pe_ddpg.__all__:  # every public name resolves, and dir() lists it
         assert getattr(pe_ddpg, name) is not None and name in dir(pe_ddpg)
     with pytest.raises(AttributeError, match="has no attribute 'PrioritisedReplayBuffer'"):
