@@ -11,6 +11,10 @@
 #
 # Extra arguments after FOLDER go to the fast tier's pytest. PYTHON picks the interpreter (default python3);
 # PE_DDPG_WERROR=ON builds the wheel with warnings as errors (CI does; a newer compiler elsewhere may warn anew).
+# PE_DDPG_DEPENDENCIES_FROM=VENV seeds step 4's fresh venv with the wheel's dependencies (those of pe-ddpg[test],
+# and theirs) as VENV has them installed, a venv of the same Python (CI's .venv): their files linked, not
+# unpacked again. pip then installs the wheel alone, having checked that what it declares is met, and anything
+# VENV lacks from the index. Without it, step 4 installs every dependency from the index, as a user's pip would.
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -85,6 +89,83 @@ say "repaired to $(basename "$wheel"): the licence and typing files in it, no li
 
 # 4. Installed with no compiler, the fast tier from outside the tree.
 "$PYTHON" -m venv "$WORK/venv"
+if [[ -n ${PE_DDPG_DEPENDENCIES_FROM:-} ]]; then
+  if [[ ! -x $PE_DDPG_DEPENDENCIES_FROM/bin/python ]]; then
+    echo "check_package: PE_DDPG_DEPENDENCIES_FROM=$PE_DDPG_DEPENDENCIES_FROM is not a venv" >&2
+    exit 1
+  fi
+  "$PE_DDPG_DEPENDENCIES_FROM/bin/python" - "$wheel" "$WORK/venv" <<'PY'
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+import zipfile
+from email.parser import Parser
+from importlib import metadata
+
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
+
+wheel, venv = sys.argv[1:]
+target = subprocess.run([os.path.join(venv, "bin", "python"), "-c",
+                         "import sys, sysconfig; print('%d.%d' % sys.version_info[:2]); "
+                         "print(sysconfig.get_path('purelib'))"], capture_output=True, text=True, check=True)
+version, target_site = target.stdout.split("\n")[:2]
+if version != "%d.%d" % sys.version_info[:2]:
+    sys.exit(f"check_package: PE_DDPG_DEPENDENCIES_FROM is Python {sys.version_info[0]}.{sys.version_info[1]}, "
+             f"the fresh venv {version}")
+source_site = sysconfig.get_path("purelib")
+installed = {canonicalize_name(d.metadata["Name"]): d for d in metadata.distributions(path=[source_site])}
+with zipfile.ZipFile(wheel) as archive:
+    name = next(n for n in archive.namelist() if n.endswith(".dist-info/METADATA"))
+    ours = Parser().parsestr(archive.read(name).decode())
+
+# The closure of what pe-ddpg[test] requires: each distribution with the extras asked of it ("" its own needs).
+ours_key = canonicalize_name(ours["Name"])
+expanded: dict[str, set[str]] = {}
+pending = [(ours_key, {"", "test"})]
+while pending:
+    key, extras = pending.pop()
+    new = extras - expanded.setdefault(key, set())
+    if not new or (key != ours_key and key not in installed):
+        continue
+    expanded[key] |= new
+    requirements = ours.get_all("Requires-Dist") if key == ours_key else installed[key].requires
+    for requirement in map(Requirement, requirements or []):
+        marker = requirement.marker
+        if ("" in new) if marker is None else any(marker.evaluate({"extra": extra}) for extra in new):
+            pending.append((canonicalize_name(requirement.name), {"", *requirement.extras}))
+wanted = sorted(key for key in expanded if key != ours_key)
+
+# Each one's files, as its RECORD lists them, and the bytecode its imports wrote, linked into the fresh venv
+# (copied across file systems); scripts outside site-packages are left out. What the source venv lacks, pip
+# installs from the index below.
+linked = 0
+for key in wanted:
+    if key not in installed:
+        continue
+    for file in installed[key].files or []:
+        source = os.path.normpath(os.path.join(source_site, file))
+        if not source.startswith(source_site + os.sep) or not os.path.isfile(source):
+            continue
+        cached = importlib.util.cache_from_source(source) if source.endswith(".py") else None
+        for path in (source, cached) if cached and os.path.isfile(cached) else (source,):
+            destination = os.path.join(target_site, os.path.relpath(path, source_site))
+            if os.path.exists(destination):
+                continue
+            os.makedirs(os.path.dirname(destination), exist_ok=True)
+            try:
+                os.link(path, destination)
+            except OSError:
+                shutil.copy2(path, destination)
+            linked += 1
+print(f"check_package: {sum(key in installed for key in wanted)} of the {len(wanted)} distributions pe-ddpg[test] "
+      f"needs linked from {sys.prefix} ({linked} files)")
+PY
+  say "the fresh venv seeded from $PE_DDPG_DEPENDENCIES_FROM"
+fi
 # (--no-compile: byte-compiling torch's files would take longer than installing them; imports compile what runs,
 # once, PYTHONDONTWRITEBYTECODE being unset.)
 unset PYTHONDONTWRITEBYTECODE
