@@ -105,8 +105,12 @@ import zipfile
 from email.parser import Parser
 from importlib import metadata
 
-from packaging.requirements import Requirement
-from packaging.utils import canonicalize_name
+try:
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+except ImportError:  # a venv without packaging: pip's copy
+    from pip._vendor.packaging.requirements import Requirement
+    from pip._vendor.packaging.utils import canonicalize_name
 
 wheel, venv = sys.argv[1:]
 target = subprocess.run([os.path.join(venv, "bin", "python"), "-c",
