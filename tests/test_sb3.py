@@ -103,6 +103,32 @@ def test_without_stable_baselines3_the_import_names_the_extra(monkeypatch: pytes
     assert raised.value.__cause__ is None and raised.value.__suppress_context__
 
 
+def _import_beside_sb3(version: str, monkeypatch: pytest.MonkeyPatch) -> Any:
+    """Import pe_ddpg.sb3 anew with SB3 claiming ``version``; this test's module and classes are given back after."""
+    import pe_ddpg
+    import stable_baselines3
+
+    monkeypatch.setattr(stable_baselines3, "__version__", version)
+    monkeypatch.setattr(pe_ddpg, "sb3", sys.modules["pe_ddpg.sb3"])
+    monkeypatch.delitem(sys.modules, "pe_ddpg.sb3")
+    return importlib.import_module("pe_ddpg.sb3")
+
+
+@pytest.mark.parametrize("version", ["2.9.0", "2.9.2", "2.9", "2.9.3.dev1", "2.9.2+local"])
+def test_the_sb3_versions_whose_train_ours_follow_are_accepted(version: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    module = _import_beside_sb3(version, monkeypatch)
+    assert module.PERTD3 is not PERTD3 and issubclass(module.PERTD3, TD3)  # a module made anew, whole
+
+
+@pytest.mark.parametrize("version", ["2.8.0", "2.10.0", "2.10.0a0", "2.90.0", "3.0.0", "12.9.0", "unknown"])
+def test_another_sb3_version_is_refused_at_import(version: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(ImportError) as raised:
+        _import_beside_sb3(version, monkeypatch)
+    assert str(raised.value) == (
+        "pe_ddpg.sb3 follows Stable-Baselines3 >=2.9,<2.10 (PERTD3 and PERSAC train with edited copies of its TD3 "
+        f"and SAC train()), and Stable-Baselines3 {version} is installed: pip install 'stable-baselines3>=2.9,<2.10'")
+
+
 # --- the buffer on its own ----------------------------------------------------------------------------------------
 
 def test_add_stores_each_env_in_its_own_slot_and_sample_returns_sb3_fields() -> None:

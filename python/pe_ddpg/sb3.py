@@ -6,13 +6,15 @@ algorithm is SB3's own (its policies, rollouts, logging, callbacks, ``predict``,
 the buffer, which samples transitions in proportion to ``(|delta| + eps) ** alpha``,
 and ``train()``, which weights the critics' loss by the batch's importance weights
 and writes ``|delta|`` back as the new priorities. docs/sb3.md describes every
-parameter and what is not supported. Needs ``pip install 'pe-ddpg[sb3]'``.
+parameter and what is not supported. Needs ``pip install 'pe-ddpg[sb3]'``: Stable-Baselines3 2.9.x, the
+version whose ``train()`` ours follow; importing this module beside any other raises ImportError.
 """
 
 from __future__ import annotations
 
 import io
 import pathlib
+import re
 import warnings
 from collections.abc import Iterable
 from typing import Any, TypeVar
@@ -20,11 +22,21 @@ from typing import Any, TypeVar
 import numpy as np
 
 try:
-    import stable_baselines3  # noqa: F401
+    import stable_baselines3
 except ModuleNotFoundError as _error:
     if (_error.name or "").partition(".")[0] != "stable_baselines3":
         raise
     raise ModuleNotFoundError("pe_ddpg.sb3 needs Stable-Baselines3: pip install 'pe-ddpg[sb3]'") from None
+else:
+    # PERTD3.train and PERSAC.train are edited copies of TD3.train and SAC.train in SB3 2.9.x; another version may
+    # change what those do, and ours would silently stop following it. So any other version is refused here, before
+    # SB3's modules are imported, rather than warned about: a warning is easy to miss (and pytest's
+    # filterwarnings=error would fail on it anyway). pyproject.toml's sb3 extra carries the same bound.
+    if re.match(r"2\.9(?![0-9])", stable_baselines3.__version__) is None:
+        raise ImportError(
+            "pe_ddpg.sb3 follows Stable-Baselines3 >=2.9,<2.10 (PERTD3 and PERSAC train with edited copies of its TD3 "
+            f"and SAC train()), and Stable-Baselines3 {stable_baselines3.__version__} is installed: "
+            "pip install 'stable-baselines3>=2.9,<2.10'")
 
 import torch as th
 from gymnasium import spaces
