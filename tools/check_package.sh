@@ -1,11 +1,16 @@
 #!/usr/bin/env bash
 # The package as a user receives it, checked on this machine (CI runs it; so does the wheels workflow's sdist job):
 #   1. the sdist, holding what a build needs and nothing of a checkout's own (results, runs, build folders, venvs);
+#      its long description (the README, PyPI's project page) at most 150 lines, every link in it absolute and
+#      naming a file of this tree, and twine check --strict passing on it; the tag a release of its version needs
+#      accepted by the wheels workflow's rule (tools/check_tag.py), and near misses refused;
 #   2. a wheel built from that sdist alone, in an empty folder (a file the sdist lacks fails the build here);
-#   3. that wheel repaired by auditwheel to a manylinux tag, with no library outside the policy;
+#   3. that wheel repaired by auditwheel to a manylinux tag, with no library outside the policy, and twine check
+#      --strict passing on it;
 #   4. the repaired wheel installed into a fresh venv with no compiler reachable, and the fast tier run against
 #      it from a folder outside the source tree, so that the tests import the installed package;
-#   5. the wheel builds cibuildwheel would make on each platform, against the list pyproject.toml intends.
+#   5. the wheel builds cibuildwheel would make on each platform and architecture, against the lists intended: on
+#      Linux the host's own architecture unless another is asked for (each wheels runner builds its own).
 #
 #   tools/check_package.sh [FOLDER]     everything under FOLDER (default build/package-check), remade each time
 #
@@ -56,7 +61,50 @@ if missing or unwanted:
 print(f"check_package: the sdist holds the {len(needed)} files a build needs among {len(members)}, and no "
       "results, runs, build folders or venvs")
 PY
-say "sdist $(basename "$sdist") checked"
+"$WORK/tools/bin/python" - "$sdist" "$ROOT" <<'PY'
+import os
+import re
+import sys
+import tarfile
+from email.parser import Parser
+
+sdist, root = sys.argv[1:]
+with tarfile.open(sdist) as archive:
+    info = next(member for member in archive.getmembers() if member.name.count("/") == 1
+                and member.name.endswith("/PKG-INFO"))
+    description = Parser().parsestr(archive.extractfile(info).read().decode()).get_payload()
+# PyPI shows the README without the repository around it: a relative link there leads nowhere.
+lines = description.rstrip("\n").count("\n") + 1
+code = re.sub(r"```.*?```", "", description, flags=re.DOTALL)  # commands and examples hold no links
+targets = re.findall(r"\]\(([^)\s]+)\)", code) + re.findall(r"^\[[^]]+\]:\s*(\S+)", code, flags=re.MULTILINE)
+targets += re.findall(r"(?:href|src)=\"([^\"]+)\"", code)
+base = "https://github.com/pe-ddpg/pe_ddpg/"
+problems = [f"{target}: not absolute" for target in targets if not target.startswith("https://")]
+for target in targets:
+    kind, _, path = target.removeprefix(base).partition("/main/") if target.startswith(base) else ("", "", "")
+    path = path.partition("#")[0]
+    if kind == "blob" and not os.path.isfile(os.path.join(root, path)) or \
+            kind == "tree" and not os.path.isdir(os.path.join(root, path)):
+        problems.append(f"{target}: {path} is not in this tree")
+if lines > 150 or not targets or problems:
+    sys.exit(f"check_package: the sdist's long description has {lines} lines (at most 150) and {len(targets)} "
+             f"links; " + "; ".join(problems))
+print(f"check_package: the long description has {lines} lines and {len(targets)} links, all absolute and "
+      "naming files of this tree")
+PY
+"$WORK/tools/bin/twine" check --strict "$sdist"
+# The release dry run's tag: the one a release of the built version needs passes the workflow's rule, and the
+# version without its v, or with something after it, does not.
+version=$(basename "$sdist" .tar.gz)
+version=${version#pe_ddpg-}
+"$WORK/tools/bin/python" "$ROOT/tools/check_tag.py" "v$version"
+for refused in "$version" "v$version.1" "v${version}rc1" "V$version"; do
+  if "$WORK/tools/bin/python" "$ROOT/tools/check_tag.py" "$refused" 2> /dev/null; then
+    echo "check_package: tools/check_tag.py accepted the tag $refused for version $version" >&2
+    exit 1
+  fi
+done
+say "sdist $(basename "$sdist") checked: its description renders (twine check --strict), the tag v$version would publish it"
 
 # 2. A wheel from the sdist alone.
 tar -xzf "$sdist" -C "$WORK/unpacked"
@@ -85,7 +133,8 @@ if not licenses or len(typed) != 2 or grafted:
     sys.exit(f"check_package: the wheel has licence files {licenses}, typing files {typed}, grafted libraries "
              f"{grafted}")
 PY
-say "repaired to $(basename "$wheel"): the licence and typing files in it, no library grafted"
+"$WORK/tools/bin/twine" check --strict "$wheel"
+say "repaired to $(basename "$wheel"): the licence and typing files in it, no library grafted, twine check passed"
 
 # 4. Installed with no compiler, the fast tier from outside the tree.
 "$PYTHON" -m venv "$WORK/venv"
@@ -190,23 +239,31 @@ say "installed into a fresh venv without a compiler"
 "$WORK/venv/bin/python" -m pytest "$ROOT/tests" -p no:cacheprovider "$@"
 say "the fast tier passed against the installed wheel"
 
-# 5. The builds cibuildwheel would make: CPython 3.10 to 3.14 on each platform's intended architectures.
-for platform_archs in "linux x86_64 aarch64" "macos arm64" "windows AMD64"; do
-  set -- $platform_archs
-  platform=$1
-  shift
-  listed=$(cd "$ROOT" && "$WORK/tools/bin/cibuildwheel" --print-build-identifiers --platform "$platform" | sort)
-  intended=$(for arch in "$@"; do for minor in 10 11 12 13 14; do
+# 5. The builds cibuildwheel would make: CPython 3.10 to 3.14 on each platform's intended architectures. Linux's
+# archs are auto64: with no --archs, the host's own 64-bit architecture alone (the wheels workflow has no
+# emulation, so a runner listing another's would fail), and the other one when asked for.
+host=$(uname -m)
+case $host in x86_64 | aarch64) ;; arm64) host=aarch64 ;; *) host="" ;; esac
+# Each case: platform, the --archs asked for (configured: none, pyproject.toml's), the architecture intended.
+for case in "linux configured $host" "linux x86_64 x86_64" "linux aarch64 aarch64" "macos configured arm64" \
+    "windows configured AMD64"; do
+  read -r platform asked arch <<< "$case"
+  [[ -n ${arch:-} ]] || continue  # a Linux host of neither architecture: no own list to expect
+  options=(--print-build-identifiers --platform "$platform")
+  [[ $asked == configured ]] || options+=(--archs "$asked")
+  listed=$(cd "$ROOT" && "$WORK/tools/bin/cibuildwheel" "${options[@]}" | sort)
+  intended=$(for minor in 10 11 12 13 14; do
     case $platform in
       linux) echo "cp3$minor-manylinux_$arch" ;;
       macos) echo "cp3$minor-macosx_$arch" ;;
       windows) echo "cp3$minor-win_$(echo "$arch" | tr '[:upper:]' '[:lower:]')" ;;
     esac
-  done; done | sort)
+  done | sort)
   if [ "$listed" != "$intended" ]; then
-    echo "check_package: cibuildwheel would build, on $platform:" $listed "; intended:" $intended >&2
+    echo "check_package: cibuildwheel would build, on $platform (archs $asked) on this $(uname -m) host:" $listed \
+      "; intended:" $intended >&2
     exit 1
   fi
-  echo "check_package: cibuildwheel on $platform:" $listed
+  echo "check_package: cibuildwheel on $platform (archs $asked):" $listed
 done
 say "passed"
