@@ -1,13 +1,15 @@
 """Prioritized replay for Stable-Baselines3's DDPG, TD3 and SAC, on pe_ddpg's C++ engine.
 
+For Stable-Baselines3 2.9.x: the ``train()`` of PERTD3 and PERSAC are edited copies of that version's, so
+importing this module beside any other version raises ImportError.
+
 ``from pe_ddpg.sb3 import PERTD3`` and ``PERTD3("MlpPolicy", "Pendulum-v1")``: the
 algorithm is SB3's own (its policies, rollouts, logging, callbacks, ``predict``,
 ``save``/``load``, ``save_replay_buffer``/``load_replay_buffer``); what changes is
 the buffer, which samples transitions in proportion to ``(|delta| + eps) ** alpha``,
 and ``train()``, which weights the critics' loss by the batch's importance weights
 and writes ``|delta|`` back as the new priorities. docs/sb3.md describes every
-parameter and what is not supported. Needs ``pip install 'pe-ddpg[sb3]'``: Stable-Baselines3 2.9.x, the
-version whose ``train()`` ours follow; importing this module beside any other raises ImportError.
+parameter and what is not supported. Needs ``pip install 'pe-ddpg[sb3]'``.
 """
 
 from __future__ import annotations
