@@ -244,10 +244,10 @@ say "the fast tier passed against the installed wheel"
 # emulation, so a runner listing another's would fail), and the other one when asked for.
 host=$(uname -m)
 case $host in x86_64 | aarch64) ;; arm64) host=aarch64 ;; *) host="" ;; esac
-# Each case: platform, the --archs asked for (configured: none, pyproject.toml's), the architecture intended.
-for case in "linux configured $host" "linux x86_64 x86_64" "linux aarch64 aarch64" "macos configured arm64" \
+# Each row: the platform, the --archs asked for ("configured": none, so pyproject.toml's), the architecture intended.
+for row in "linux configured $host" "linux x86_64 x86_64" "linux aarch64 aarch64" "macos configured arm64" \
     "windows configured AMD64"; do
-  read -r platform asked arch <<< "$case"
+  read -r platform asked arch <<< "$row"
   [[ -n ${arch:-} ]] || continue  # a Linux host of neither architecture: no own list to expect
   options=(--print-build-identifiers --platform "$platform")
   [[ $asked == configured ]] || options+=(--archs "$asked")
