@@ -104,7 +104,7 @@ for refused in "$version" "v$version.1" "v${version}rc1" "V$version"; do
     exit 1
   fi
 done
-say "sdist $(basename "$sdist") checked: its description renders (twine check --strict), the tag v$version would publish it"
+say "sdist $(basename "$sdist") checked: its description renders (twine check --strict); tag v$version would publish it"
 
 # 2. A wheel from the sdist alone.
 tar -xzf "$sdist" -C "$WORK/unpacked"
