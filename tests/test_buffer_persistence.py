@@ -307,7 +307,7 @@ def test_buffer_file_error_is_a_value_error(saved, tmp_path):
 
 
 # A file with a valid checksum that describes a state no buffer can reach must be
-# rejected too. The format (docs/buffer-format.md): preamble "<8sII" (magic,
+# rejected too. The format (docs/design/buffer-format.md): preamble "<8sII" (magic,
 # version, header length), a JSON header, arrays each padded to 64 bytes, CRC-32.
 
 PREAMBLE = struct.Struct("<8sII")

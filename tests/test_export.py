@@ -196,7 +196,9 @@ def test_bad_input_is_one_line_and_writes_nothing(case: str, message: str, train
 
 
 def _deploy_example() -> str:
-    (code,) = re.findall(r"```python\n(.*?)```", (ROOT / "docs" / "deploy.md").read_text(), flags=re.DOTALL)
+    page = (ROOT / "docs" / "guide" / "evaluation.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", page, flags=re.DOTALL)
+    (code,) = [code for code in blocks if "import onnxruntime" in code]
     return code
 
 

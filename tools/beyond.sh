@@ -15,7 +15,7 @@ TASKS=InvertedDoublePendulum-v5,Hopper-v5,HalfCheetah-v5
 # The variants the issue requires (60 runs).
 "$PE_DDPG" study --out results/beyond --preset mujoco --tasks "$TASKS" --algos td3,pe-td3 \
   --prioritizations proportional,rank,lap --seeds 5 --steps 100000 --workers "$WORKERS" --quiet
-# The check of our TD3 against Stable-Baselines3's on Hopper-v5 (docs/beyond-pendulum.md): the one
+# The check of our TD3 against Stable-Baselines3's on Hopper-v5 (docs/results/mujoco.md): the one
 # difference of settings left between the two, the output layers' initialization, set to theirs.
 "$PE_DDPG" study --out results/beyond/final-layer-fan-in --preset mujoco --tasks Hopper-v5 --algos td3 \
   --set final_layer_init=fan_in --seeds 5 --steps 100000 --workers "$WORKERS" --quiet

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The studies behind results/ and docs/reproduction.md, in the order they were run.
+# The studies behind results/ and docs/results/reproduction.md, in the order they were run.
 # Resumable: rerunning skips finished runs and continues interrupted ones.
 # On a 2-core machine the first five studies take about 3 hours; issue 13's runs below
 # about 9 more (about 280 runs of 100 to 500 episodes).

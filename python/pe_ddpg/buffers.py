@@ -68,7 +68,7 @@ class _Persistence:
 
         The file holds everything needed to continue identically: transitions,
         cursor, size, priorities, max priority, generations and the RNG state.
-        Its format is documented in docs/buffer-format.md; it is not pickle, so
+        Its format is documented in docs/design/buffer-format.md; it is not pickle, so
         loading it never runs code.
         """
         state = self._export_state()
@@ -168,7 +168,7 @@ class RankPrioritizedReplayBuffer(_Persistence, _core.RankPrioritizedReplayBuffe
     ``beta`` annealed from 0.5 to 1 for this variant.
 
     The order is exact (a counted B+ tree in the engine: O(log N) per new
-    priority and per draw; see docs/design.md). :meth:`priorities` returns the
+    priority and per draw; see docs/design/engine.md). :meth:`priorities` returns the
     stored ``|delta|`` and :meth:`ranks` the ranks. The rest is as in
     :class:`PrioritizedReplayBuffer`: generations, thread safety, the GIL
     released by the heavy methods, save/load and pickling.

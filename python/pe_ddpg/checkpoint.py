@@ -5,7 +5,7 @@ A checkpoint is a folder ``checkpoints/episode-NNNNNN`` of the run folder:
 - ``agent.pt``: networks, targets and both optimizers, plus torch's RNG state,
   as tensors in containers (read back with ``torch.load(weights_only=True)``,
   which refuses anything else, so loading never runs code from the file);
-- ``buffer.bin``: the replay buffer in its own format (docs/buffer-format.md);
+- ``buffer.bin``: the replay buffer in its own format (docs/design/buffer-format.md);
   a distributed run writes one file per replay shard instead,
   ``buffer-shard00.bin``, ``buffer-shard01.bin``, ...;
 - ``state.json``: the config, the step and episode counters (a distributed run

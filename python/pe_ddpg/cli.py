@@ -192,7 +192,7 @@ def _export(options: argparse.Namespace) -> int:
     agent, config = load_agent(options.run)
     export_policy(agent, config, out, format=export_format)
     print(f"the policy of {config.algo} on {config.env_id} as {export_format} in {out} (raw observation in, "
-          "the task's action out; docs/deploy.md)")
+          "the task's action out; docs/guide/evaluation.md)")
     return 0
 
 
@@ -405,7 +405,7 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--set", action="append", metavar="KEY=VALUE", help="change any setting (repeatable)")
     train.add_argument("--actors", type=int, metavar="N",
                        help="Ape-X on Ray: N rollout actors feeding sharded prioritized replay, one learner "
-                            "(needs pip install 'pe-ddpg[ray]'; docs/distributed.md)")
+                            "(needs pip install 'pe-ddpg[ray]'; docs/guide/distributed.md)")
     train.add_argument("--shards", type=int, metavar="K", help="with --actors: replay shards (default 1)")
     train.add_argument("--ray-address", metavar="ADDR",
                        help="with --actors: join this Ray cluster ('auto', host:port, ray://host:port) instead of "
@@ -417,7 +417,7 @@ def _parser() -> argparse.ArgumentParser:
     pacing.add_argument("--free-actors", action="store_true",
                         help="with --actors: actors never wait, as in Ape-X (for a plant that cannot pause; a fast "
                              "simulator then outruns the learner)")
-    plant = train.add_argument_group("real time (docs/realtime.md)")
+    plant = train.add_argument_group("real time (docs/guide/realtime.md)")
     plant.add_argument("--realtime", type=float, metavar="PERIOD",
                        help="drive the task as a plant stepping every PERIOD seconds, with the learner in a thread "
                             "beside the control loop (Pendulum-v1 integrates over the period: 0.01 is 100 Hz)")
@@ -442,7 +442,7 @@ def _parser() -> argparse.ArgumentParser:
     export = commands.add_parser("export", help="the trained policy alone, to deploy (ONNX or TorchScript)",
                                  description="Write the actor with the task's observation flattening and action "
                                              "scaling built in: raw observations in, the task's actions out "
-                                             "(docs/deploy.md).")
+                                             "(docs/guide/evaluation.md).")
     export.add_argument("run", help="a run folder (its newest checkpoint), or a checkpoint folder")
     export.add_argument("--format", default="onnx",
                         help="onnx (for ONNX Runtime; needs pip install 'pe-ddpg[export]') or torchscript "

@@ -157,7 +157,7 @@ class Config:
     """How the importance weights (N P(i))^-beta are scaled to at most 1: ``buffer`` divides by their maximum over
     the whole buffer (Schaul et al.; what the buffer returns), ``batch`` by the minibatch's maximum (the thesis's
     Algorithm 1 can be read either way: its max_i may run over the minibatch). With the buffer's maximum, one
-    transition of tiny |delta| makes every other weight small; docs/reproduction.md shows what that does next to
+    transition of tiny |delta| makes every other weight small; docs/results/reproduction.md shows what that does next to
     the critic's weight decay."""
 
     noise: NoiseKind = "gaussian"
@@ -215,7 +215,7 @@ class Config:
     actors: int | None = None
     """None: the single-process loop above (Algorithm 1). N: Ape-X on Ray (the ``ray`` extra): N rollout actors, each
     with its own environment and exploration noise, feed prioritized replay shards from which one learner samples
-    (docs/distributed.md)."""
+    (docs/guide/distributed.md)."""
 
     shards: int = 1
     """With actors: the replay shards (Ray actors) that buffer_size is split across."""
@@ -260,7 +260,7 @@ class Config:
     startup_timeout: float = 300.0
     """With actors: seconds the run's shards and actors may take to start (placed on a node, their process started,
     their constructor run) before the run gives up, saying which were not placed and which were still starting.
-    On a busy cluster whose workers run at Ray's nice 15, starting can take minutes (docs/distributed.md)."""
+    On a busy cluster whose workers run at Ray's nice 15, starting can take minutes (docs/guide/distributed.md)."""
 
     def __post_init__(self) -> None:
         for setting in dataclasses.fields(self):
@@ -534,7 +534,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # - 1000 random steps before learning, to fill the buffer with diverse transitions;
     # - Gaussian noise 0.1, memoryless, which is as good as Ornstein-Uhlenbeck here;
     # - alpha 0.6, beta 0.4 -> 1, eps 1e-6: Schaul et al.'s proportional variant.
-    # docs/presets.md shows what these reach on Pendulum-v1, measured.
+    # docs/guide/training.md shows what these reach on Pendulum-v1, measured.
     "default": {},
     # The thesis, chapter 5.2 and Table 5.x: Adam with lr 1e-4 (actor) and 1e-3
     # (critic), critic L2 1e-2, gamma 0.99, tau 1e-4, minibatch 64, buffer 10000,

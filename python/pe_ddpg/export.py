@@ -34,7 +34,9 @@ from .networks import Actor
 __all__ = ["EXPORT_FORMATS", "DeployedPolicy", "ExportFormat", "deployed_policy", "export_policy",
            "require_onnx_exporter"]
 
+#: The file formats :func:`export_policy` writes.
 ExportFormat = Literal["onnx", "torchscript"]
+#: :data:`ExportFormat`'s values, the choices of ``pe-ddpg export --format``.
 EXPORT_FORMATS: tuple[str, ...] = get_args(ExportFormat)
 ONNX_INPUT, ONNX_OUTPUT = "observation", "action"
 

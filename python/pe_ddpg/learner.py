@@ -10,7 +10,7 @@ Why a thread, not a second process: the engine's calls and torch's kernels relea
 arithmetic runs on the other core while the control loop runs; what still takes the GIL (the Python between
 kernels) is short, and :func:`short_switch_interval` makes the interpreter hand it over within 0.2 ms rather than
 5 ms. A thread shares the replay and the agent without copies, and a checkpoint is the one every run writes.
-docs/realtime.md has the measurements behind the choice.
+docs/guide/realtime.md has the measurements behind the choice.
 
 The control loop acts with a copy of the actor, never with the networks being trained (a forward pass during
 Adam's in-place step would read half-updated weights): after each update the learner copies the actor's weights

@@ -15,7 +15,7 @@ and the fixed action cycle of SenseAct (Mahmood et al., 2018) describe it:
 Time comes from a :class:`Clock`: :class:`WallClock` for a real run,
 :class:`ManualClock` for tests, where compute time is simulated by advancing it.
 :func:`task_at_rate` runs a task that integrates with a ``dt`` (Pendulum-v1) at
-another rate; :func:`realtime_task` does that and wraps it. docs/realtime.md
+another rate; :func:`realtime_task` does that and wraps it. docs/guide/realtime.md
 has the model and its reasons.
 """
 

@@ -1,6 +1,6 @@
 """The thesis's tables and figures, recomputed from a study's runs, beside the thesis's values.
 
-The statistics (docs/reproduction.md explains the choices):
+The statistics (docs/results/reproduction.md explains the choices):
 
 - episode intervals "a-b" are episodes a+1 ... b (1-based), so "50-100" is 50
   episodes and the intervals do not overlap;

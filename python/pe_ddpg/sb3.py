@@ -5,7 +5,7 @@ algorithm is SB3's own (its policies, rollouts, logging, callbacks, ``predict``,
 ``save``/``load``, ``save_replay_buffer``/``load_replay_buffer``); what changes is
 the buffer, which samples transitions in proportion to ``(|delta| + eps) ** alpha``,
 and ``train()``, which weights the critics' loss by the batch's importance weights
-and writes ``|delta|`` back as the new priorities. docs/sb3.md describes every
+and writes ``|delta|`` back as the new priorities. docs/guide/sb3.md describes every
 parameter and what is not supported. Needs ``pip install 'pe-ddpg[sb3]'``.
 """
 

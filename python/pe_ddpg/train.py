@@ -22,14 +22,15 @@ def train(config: Config | None = None, *, out: str | Path | None = None, resume
           on_episode: EpisodeCallback | None = None) -> TrainResult:
     """Train DDPG or PE-DDPG as ``config`` says; return the agent and the per-episode records.
 
-    out: the run folder (default ``runs/<env>__<algo>__seed<seed>__<time>``).
-    resume: continue from the newest checkpoint in ``out`` (or start afresh if there is none).
-    progress: False for silence; otherwise a progress line on standard error, rewritten after every episode on a
-        terminal (or always, with True), and in a log (None, standard error not a terminal) a plain line every
-        10 episodes or 30 seconds, whichever comes later.
-    stop_after: stop, with a checkpoint, after this many episodes of this call.
-    on_episode: called with each episode's record (the row of episodes.csv) as it ends; returning False ends the
-        run there, with a checkpoint, as ``stop_after`` does (SB3's callbacks have the same rule).
+    Args:
+        out: the run folder (default ``runs/<env>__<algo>__seed<seed>__<time>``).
+        resume: continue from the newest checkpoint in ``out`` (or start afresh if there is none).
+        progress: False for silence; otherwise a progress line on standard error, rewritten after every episode on a
+            terminal (or always, with True), and in a log (None, standard error not a terminal) a plain line every
+            10 episodes or 30 seconds, whichever comes later.
+        stop_after: stop, with a checkpoint, after this many episodes of this call.
+        on_episode: called with each episode's record (the row of episodes.csv) as it ends; returning False ends the
+            run there, with a checkpoint, as ``stop_after`` does (SB3's callbacks have the same rule).
     """
     config = config or Config()
     with torch_settings(config.torch_threads, config.flush_denormals):

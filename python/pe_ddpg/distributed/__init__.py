@@ -1,4 +1,4 @@
-"""Ape-X PE-DDPG on Ray: many rollout actors, sharded prioritized replay, one learner (docs/distributed.md).
+"""Ape-X PE-DDPG on Ray: many rollout actors, sharded prioritized replay, one learner (docs/guide/distributed.md).
 
 - :mod:`.actor`: a rollout actor (its environment, exploration noise and copy of the networks);
 - :mod:`.shard`: a replay shard (one of the engine's buffers);

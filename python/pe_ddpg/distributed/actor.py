@@ -37,7 +37,7 @@ from .shard import Chunk
 
 __all__ = ["ACTOR_STREAM", "Episode", "RolloutActor", "RolloutReport", "Weights", "actor_sigma"]
 
-# The spawn key (ACTOR_STREAM, i) of the run's SeedSequence seeds actor i.
+#: The spawn key (ACTOR_STREAM, i) of the run's SeedSequence seeds actor i.
 ACTOR_STREAM = 1
 
 

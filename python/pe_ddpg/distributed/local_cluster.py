@@ -13,7 +13,7 @@ removed node's actors are restarted elsewhere soon.
         cluster.add_node()
 
 The head node is the one a driver on this machine connects through; it is
-never removed (losing it is losing the cluster: docs/distributed.md).
+never removed (losing it is losing the cluster: docs/guide/distributed.md).
 """
 
 from __future__ import annotations

@@ -273,7 +273,7 @@ class _Run:
         if self.limiter.outrun():
             _log.warning("the actors outran the learner: %d updates for %d transitions, %.3g samples per inserted "
                          "transition against the target %g; on a fast simulator, a ratio_tolerance (the default, "
-                         "without --free-actors) holds the target (docs/distributed.md)", self.learner.updates,
+                         "without --free-actors) holds the target (docs/guide/distributed.md)", self.learner.updates,
                          self.limiter.inserts, achieved, target)
 
     def stop(self) -> None:

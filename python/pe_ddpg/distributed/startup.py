@@ -126,5 +126,5 @@ def _verdict(states: dict[str, str | None], placed_at: dict[str, float], now: fl
         longest = max(now - placed_at[name] for name in starting)
         parts.append(f"{_names(starting)} {'was' if len(starting) == 1 else 'were'} placed and still starting "
                      f"after {longest:.0f} s (a busy node: Ray's workers run at nice 15 on a cluster of `ray start`, "
-                     "docs/distributed.md); raise startup_timeout (--set startup_timeout=SECONDS)")
+                     "docs/guide/distributed.md); raise startup_timeout (--set startup_timeout=SECONDS)")
     return f"the run did not start within {limit:g} s (startup_timeout): " + "; ".join(parts)
