@@ -37,6 +37,7 @@ napoleon_numpy_docstring = True
 html_theme = "furo"
 html_title = f"pe_ddpg {release}"
 html_show_sourcelink = False
+html_copy_source = False
 
 
 # The docstrings are written for help() as much as for this site, and write an absolute value as |delta|, which
