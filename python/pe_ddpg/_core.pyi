@@ -1,4 +1,8 @@
-"""Type stubs for the C++ replay engine (pe_ddpg._core)."""
+"""Type stubs for the C++ replay engine (pe_ddpg._core).
+
+The signatures are those the bindings declare (cpp/bindings.cpp), and each docstring is the summary line of the
+binding's own, which ``help()`` shows in full; tests/test_buffer_docs.py keeps the two in agreement.
+"""
 
 from collections.abc import Sequence
 from typing import Any
@@ -7,65 +11,79 @@ import numpy as np
 import numpy.typing as npt
 
 _Shape = int | Sequence[int]
-_Floats = float | npt.ArrayLike
-_Ints = int | npt.ArrayLike
 
 class Batch:
-    """A sampled batch: fresh arrays, the leading dimension is the batch size."""
+    """A sampled batch: fresh arrays, owned by the caller, whose leading dimension is the batch size."""
 
     @property
-    def obs(self) -> npt.NDArray[np.float32]: ...
+    def obs(self) -> npt.NDArray[np.float32]:
+        """The observations, float32, of shape ``(batch_size, *obs_shape)``."""
     @property
-    def act(self) -> npt.NDArray[np.float32]: ...
+    def act(self) -> npt.NDArray[np.float32]:
+        """The actions, float32, of shape ``(batch_size, *act_shape)``."""
     @property
-    def reward(self) -> npt.NDArray[np.float32]: ...
+    def reward(self) -> npt.NDArray[np.float32]:
+        """The rewards, float32, of shape ``(batch_size,)`` (for k-step transitions, each the discounted sum of k
+        rewards)."""
     @property
-    def next_obs(self) -> npt.NDArray[np.float32]: ...
+    def next_obs(self) -> npt.NDArray[np.float32]:
+        """The observations after each transition, float32, of shape ``(batch_size, *obs_shape)``."""
     @property
     def terminated(self) -> npt.NDArray[np.float32]:
-        """1.0 where the episode terminated (no bootstrap), 0.0 elsewhere."""
+        """1.0 where the episode terminated (the target does not bootstrap), 0.0 elsewhere; float32."""
     @property
     def steps(self) -> npt.NDArray[np.float32]:
-        """Environment steps each reward sums, k: the bootstrap from next_obs is discounted by gamma ** k (1.0 for
-        one-step transitions; whole numbers, exact in float32)."""
+        """The environment steps each reward sums, k: the bootstrap from ``next_obs`` is discounted by
+        ``gamma ** k`` (1.0 for one-step transitions; whole numbers, exact in float32)."""
     @property
     def weights(self) -> npt.NDArray[np.float32]:
-        """Importance-sampling weights, each in [0, 1]; all 1.0 for a uniform buffer or beta = 0."""
+        """The importance-sampling weights, float32, each in ``[0, 1]``; all 1.0 for a uniform buffer or
+        ``beta = 0``."""
     @property
-    def indices(self) -> npt.NDArray[np.int64]: ...
+    def indices(self) -> npt.NDArray[np.int64]:
+        """The slots the transitions came from, int64: pass them to ``update_priorities``."""
     @property
     def generations(self) -> npt.NDArray[np.int64]:
-        """How many times each sampled slot had been written when it was sampled."""
-    def __len__(self) -> int: ...
+        """How many times each sampled slot had been written when it was sampled, int64: pass them to
+        ``update_priorities`` so that an overwritten slot keeps its new priority."""
+    def __len__(self) -> int:
+        """The batch size."""
 
 class _Buffer:
     def add(
-        self, obs: _Floats, act: _Floats, reward: float, next_obs: _Floats, terminated: bool | float,
-        steps: int | float | None = None,
+        self, obs: npt.ArrayLike, act: npt.ArrayLike, reward: npt.ArrayLike, next_obs: npt.ArrayLike,
+        terminated: npt.ArrayLike, steps: npt.ArrayLike | None = None,
     ) -> int:
-        """Store one transition; returns its slot. steps: the environment steps ``reward`` sums (a k-step
-        return), a whole number from 1 to 2**16; None is 1."""
+        """Store one transition and return its slot."""
     def extend(
-        self, obs: _Floats, act: _Floats, reward: _Floats, next_obs: _Floats, terminated: _Floats,
-        steps: _Floats | None = None,
+        self, obs: npt.ArrayLike, act: npt.ArrayLike, reward: npt.ArrayLike, next_obs: npt.ArrayLike,
+        terminated: npt.ArrayLike, steps: npt.ArrayLike | None = None,
     ) -> npt.NDArray[np.int64]:
-        """Store a batch of transitions (leading dimension); returns their slots. steps: one per row, or None
-        for 1 each."""
+        """Store a batch of transitions, in order, and return their slots."""
     def sample(self, batch_size: int, beta: float = 0.4) -> Batch:
-        """Draw batch_size transitions, with replacement."""
-    def update_priorities(self, indices: _Ints, priorities: _Floats, generations: _Ints | None = None) -> None:
-        """Set the priorities of sampled slots from signed TD errors (their absolute value is used)."""
-    def __len__(self) -> int: ...
+        """Draw ``batch_size`` transitions, with replacement."""
+    def update_priorities(
+        self, indices: npt.ArrayLike, priorities: npt.ArrayLike, generations: npt.ArrayLike | None = None
+    ) -> None:
+        """Set the priorities of sampled slots from their TD errors."""
+    def __len__(self) -> int:
+        """The number of transitions stored, at most ``capacity``."""
     @property
-    def capacity(self) -> int: ...
+    def capacity(self) -> int:
+        """The most transitions the buffer holds, fixed at construction."""
     @property
-    def obs_shape(self) -> tuple[int, ...]: ...
+    def obs_shape(self) -> tuple[int, ...]:
+        """The shape of one observation, as a tuple of ints (``()`` for a scalar)."""
     @property
-    def act_shape(self) -> tuple[int, ...]: ...
+    def act_shape(self) -> tuple[int, ...]:
+        """The shape of one action, as a tuple of ints (``()`` for a scalar)."""
     def _export_state(self) -> dict[str, Any]: ...
     def _restore_state(self, state: dict[str, Any]) -> None: ...
 
 class PrioritizedReplayBuffer(_Buffer):
+    """The engine of proportional prioritized replay; pe_ddpg.PrioritizedReplayBuffer adds saving, loading and
+    pickling."""
+
     def __init__(
         self,
         capacity: int,
@@ -76,29 +94,36 @@ class PrioritizedReplayBuffer(_Buffer):
         eps: float = 1e-6,
         min_priority: float = 0.0,
         seed: int | None = None,
-    ) -> None: ...
+    ) -> None:
+        """An empty proportional prioritized buffer."""
     @property
-    def alpha(self) -> float: ...
+    def alpha(self) -> float:
+        """The prioritization exponent."""
     @property
-    def eps(self) -> float: ...
+    def eps(self) -> float:
+        """What is added to ``|delta|`` before the exponent."""
     @property
     def min_priority(self) -> float:
-        """0: p = (|delta| + eps) ** alpha; above 0: p = max(|delta| + eps, min_priority) ** alpha (LAP)."""
+        """0: ``p = (|delta| + eps) ** alpha``; above 0: ``p = max(|delta| + eps, min_priority) ** alpha`` (LAP)."""
     @property
     def max_priority(self) -> float:
-        """The largest |delta| passed to update_priorities so far, at least 1."""
+        """The largest ``|delta|`` passed to update_priorities so far, at least 1: a new transition's priority is
+        computed from it."""
     @property
     def total_priority(self) -> float:
         """The root of the sum tree: the sum of every stored priority."""
     @property
     def min_stored_priority(self) -> float:
         """The smallest positive stored priority (inf when there is none): what normalizes the weights."""
-    def priorities(self, indices: _Ints | None = None) -> npt.NDArray[np.float64]:
-        """The stored priorities p of indices (default: every filled slot)."""
-    def sample_at(self, positions: _Floats, beta: float = 0.4) -> Batch:
-        """The transitions at positions in [0, 1) of the sampling distribution, instead of drawn ones."""
+    def sample_at(self, positions: npt.ArrayLike, beta: float = 0.4) -> Batch:
+        """The transitions at given positions of the sampling distribution, instead of drawn ones."""
+    def priorities(self, indices: npt.ArrayLike | None = None) -> npt.NDArray[np.float64]:
+        """The stored priorities ``p`` of some slots."""
 
 class RankPrioritizedReplayBuffer(_Buffer):
+    """The engine of rank-based prioritized replay; pe_ddpg.RankPrioritizedReplayBuffer adds saving, loading and
+    pickling."""
+
     def __init__(
         self,
         capacity: int,
@@ -107,26 +132,27 @@ class RankPrioritizedReplayBuffer(_Buffer):
         *,
         alpha: float = 0.7,
         seed: int | None = None,
-    ) -> None: ...
+    ) -> None:
+        """An empty rank-based prioritized buffer."""
     @property
-    def alpha(self) -> float: ...
+    def alpha(self) -> float:
+        """The exponent of the ranks."""
     @property
     def max_priority(self) -> float:
-        """The largest |delta| passed to update_priorities so far, at least 1: what a new transition gets."""
-    def priorities(self, indices: _Ints | None = None) -> npt.NDArray[np.float64]:
-        """The stored |delta| of indices (default: every filled slot), the keys the ranks sort."""
-    def ranks(self, indices: _Ints | None = None) -> npt.NDArray[np.int64]:
-        """The ranks of indices (default: every filled slot): 1 for the largest |delta|, ties to the latest set."""
+        """The largest ``|delta|`` passed to update_priorities so far, at least 1: what a new transition gets,
+        which ranks it first."""
+    def priorities(self, indices: npt.ArrayLike | None = None) -> npt.NDArray[np.float64]:
+        """The stored ``|delta|`` of some slots: the keys the ranks sort."""
+    def ranks(self, indices: npt.ArrayLike | None = None) -> npt.NDArray[np.int64]:
+        """The ranks of some slots: 1 for the largest ``|delta|``; of equal ones, the one set last ranks first."""
 
 class ReplayBuffer(_Buffer):
-    def __init__(self, capacity: int, obs_shape: _Shape, act_shape: _Shape, *, seed: int | None = None) -> None: ...
-    def sample_at(self, positions: _Floats, beta: float = 0.4) -> Batch:
-        """The transitions at positions in [0, 1) of the sampling distribution, instead of drawn ones."""
+    """The engine of uniform replay; pe_ddpg.ReplayBuffer adds saving, loading and pickling."""
+
+    def __init__(self, capacity: int, obs_shape: _Shape, act_shape: _Shape, *, seed: int | None = None) -> None:
+        """An empty uniform buffer."""
+    def sample_at(self, positions: npt.ArrayLike, beta: float = 0.4) -> Batch:
+        """The transitions at given positions of the sampling distribution, instead of drawn ones."""
 
 def precise_wait(seconds: float, spin: float) -> float:
-    """Return ``seconds`` after the call (at once if not above 0): the OS's sleep until ``spin`` seconds before,
-    then a busy-wait on the steady clock; without the GIL. ValueError for NaN or more than a week.
-
-    Returns how many seconds after that moment the wait ended (for a moment already past, how long ago it was),
-    on the engine's clock: the lateness the OS and the hypervisor caused, apart from the time a thread then takes
-    to get the GIL back."""
+    """Wait ``seconds`` from the call, precisely, without the GIL."""
