@@ -31,7 +31,8 @@ __version__ = _installed_version("pe-ddpg")
 
 # The module each public name comes from, imported when the name is first used: the replay buffers need numpy and
 # the engine, not torch, so `from pe_ddpg import PrioritizedReplayBuffer` (a user's own learner, the distributed
-# replay shards) costs a fraction of a second instead of torch's import (3.9 s here, each shard process included).
+# replay shards) does not pay for torch's import, which takes seconds in every shard process
+# (bench/results/replay.md).
 _HOMES = {
     "Agent": "agent", "UpdateResult": "agent",
     "Batch": "buffers", "BufferFileError": "buffers", "PrioritizedReplayBuffer": "buffers",

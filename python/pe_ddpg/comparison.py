@@ -31,8 +31,7 @@ What ``pe-ddpg study`` reports, following the protocol of Agarwal et al. (2021,
 
 Agarwal et al.'s own package, rliable, is not used: its bootstrap comes from
 ``arch``, whose 7.2 release fails to import beside pandas 3.1 (a TypeError in
-``deprecate_kwarg``, seen on this project's machine on 2026-12-15); the few lines
-below compute the same statistics.
+``deprecate_kwarg``); the few lines below compute the same statistics.
 """
 
 from __future__ import annotations

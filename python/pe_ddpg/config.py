@@ -175,8 +175,8 @@ class Config:
 
     flush_denormals: bool = True
     """Flush subnormal floats to zero in torch's CPU kernels. Adam's moments of weights whose gradient is exactly zero
-    (dead ReLU units) decay into the subnormal range within a few hundred steps, and arithmetic on subnormals is
-    about 100 times slower on x86: without this, steps get 2-3 times slower after a few thousand."""
+    (dead ReLU units) decay into the subnormal range within a few hundred steps, and x86 CPUs compute on
+    subnormals far more slowly: without this, steps slow down after a few thousand (docs/presets.md)."""
 
     checkpoint_every: int = 10
     """Episodes between checkpoints (a checkpoint is also written when the run ends or is stopped)."""
@@ -246,9 +246,9 @@ class Config:
     learner_prefetch: int = 8
     """With actors: batches a thread of the learner draws ahead, in one call per shard, so that the remote hop
     overlaps the gradient steps; 0 draws each batch when the update needs it. What is left over is Ray's cost per
-    call, which 8 batches a call halve against 4 (on 2 cores both measured 0.84-0.98x the single-process loop's
-    updates per second, run to run; bench/results/distributed.md). The priorities of a batch reach its shard with
-    the next call there, so a draw uses priorities at most about 2 x 8 updates old (Ape-X's are older)."""
+    call, which 8 batches a call halve against 4 (bench/results/distributed.md). The priorities of a batch reach
+    its shard with the next call there, so a draw uses priorities at most about 2 x 8 updates old (Ape-X's are
+    older)."""
 
     actor_noise_spread: float = 2.0
     """With actors: actor i of N explores with noise_sigma * spread ** (2 i / (N - 1) - 1), from noise_sigma / spread
@@ -416,8 +416,8 @@ class Config:
         """The inverse of to_dict (JSON turns tuples into lists; this turns them back), reading the config.json and
         checkpoints of earlier versions too."""
         values = dict(values)
-        # strict_ratio (until 2026-12-15, None by default: free actors) is ratio_tolerance, whose default is a
-        # tolerance; a single-process run never read it, so there it takes the new default.
+        # strict_ratio (the setting's name in earlier versions, None by default: free actors) is ratio_tolerance,
+        # whose default is a tolerance; a single-process run never read it, so there it takes the new default.
         if "strict_ratio" in values:
             strict_ratio = values.pop("strict_ratio")
             if values.get("actors") is not None:
@@ -532,9 +532,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     #   tau 1e-3 and actor lr 1e-4 learn several times slower on Pendulum;
     # - batch 256: steadier critic targets for the same number of steps;
     # - 1000 random steps before learning, to fill the buffer with diverse transitions;
-    # - Gaussian noise 0.1, memoryless, which is as good as Ornstein-Uhlenbeck here;
+    # - Gaussian noise 0.1, memoryless, which learns as well as Ornstein-Uhlenbeck on these tasks;
     # - alpha 0.6, beta 0.4 -> 1, eps 1e-6: Schaul et al.'s proportional variant.
-    # docs/presets.md shows what these reach on Pendulum-v1, measured.
+    # docs/presets.md gives what these reach on Pendulum-v1.
     "default": {},
     # The thesis, chapter 5.2 and Table 5.x: Adam with lr 1e-4 (actor) and 1e-3
     # (critic), critic L2 1e-2, gamma 0.99, tau 1e-4, minibatch 64, buffer 10000,

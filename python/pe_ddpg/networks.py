@@ -56,8 +56,9 @@ class Actor(nn.Module):
     @staticmethod
     def numpy_forward(weights: Sequence[np.ndarray], obs: np.ndarray) -> np.ndarray:
         """mu(obs) for one observation, in numpy, from :meth:`numpy_weights`: the same function as
-        :meth:`forward` (to float32 rounding), for a control loop that acts beside a learner. A module call costs
-        about 210 us of Python at batch 1 here, this 40, and the Python is what the learner's thread waits for."""
+        :meth:`forward` (to float32 rounding), for a control loop that acts beside a learner. At batch 1 a module
+        call is mostly Python, which holds the GIL the learner's thread waits for; this is a few matrix products
+        (docs/realtime.md compares the two)."""
         w1, b1, w2, b2, w3, b3 = weights
         x = np.maximum(w1 @ np.asarray(obs, dtype=np.float32) + b1, 0.0)
         x = np.maximum(w2 @ x + b2, 0.0)

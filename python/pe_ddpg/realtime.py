@@ -68,12 +68,12 @@ class WallClock:
     """``time.perf_counter`` and a wait precise to microseconds, which leaves the GIL to other threads.
 
     ``time.sleep`` alone wakes late: Linux adds its timer slack (50 us for a normal thread) and the scheduler's
-    wake-up latency, which on a busy 2-core machine measured 87 us at the median, 0.6 ms at p99 and 2.5 ms at worst
-    for a 2 ms sleep. So the clock sleeps until ``spin`` seconds before the deadline (1 ms by default, above that
-    p99) and busy-waits the rest, in the engine (``pe_ddpg._core.precise_wait``) with the GIL released: a learner
-    thread beside the control loop keeps running through the wait. A busy-wait in Python would hold the GIL for
-    up to ``spin`` every period; beside the default preset's learner at 100 Hz that cost the learner a tenth of
-    its updates. The cost is up to ``spin`` of one core per period.
+    wake-up latency, which on a busy machine reaches milliseconds (docs/realtime.md gives its quantiles). So the
+    clock sleeps until ``spin`` seconds before the deadline (1 ms by default, above the usual p99 of that
+    latency) and busy-waits the rest, in the engine (``pe_ddpg._core.precise_wait``) with the GIL released: a
+    learner thread beside the control loop keeps running through the wait. A busy-wait in Python would hold the
+    GIL for up to ``spin`` every period, taking that time from the learner's updates. The cost is up to ``spin``
+    of one core per period.
     """
 
     def __init__(self, spin: float = 0.001) -> None:
@@ -272,8 +272,8 @@ class RealTime(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
         result = self.env.step(action)
         self._probe.append(self.clock.now() - started)
         if len(self._probe) == PROBE_STEPS:
-            # statistics, not numpy: np.median's first call imports numpy's lazily loaded modules, which once took
-            # over 100 ms here, inside the plant's 11th period.
+            # statistics, not numpy: np.median's first call imports numpy's lazily loaded modules, which can take
+            # longer than a period (bench/results/realtime.md), inside the plant's 11th one.
             self.task_step_time = float(statistics.median(self._probe))
             if self.task_step_time >= self.period:
                 raise ConfigError(

@@ -31,8 +31,7 @@ __all__ = ["import_ray", "init_ray"]
 # A local cluster then listens on 127.0.0.1 only and reports no usage
 # statistics, and its workers run at the driver's niceness instead of Ray's 15:
 # otherwise, on a machine with fewer cores than processes, the learner starves
-# the actors of a plant that cannot wait (measured: 8 actors collected 0.66 of
-# 8 times one actor's rate at nice 15, 0.86 at nice 0).
+# the actors of a plant that cannot wait (docs/distributed.md gives the rates).
 for _name, _value in (("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0"), ("RAY_USAGE_STATS_ENABLED", "0"),
                       ("RAY_worker_niceness", "0")):
     os.environ.setdefault(_name, _value)

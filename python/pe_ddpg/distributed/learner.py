@@ -1,4 +1,4 @@
-"""The learner: today's Agent, fed by exact prioritized sampling over all replay shards, with prefetching.
+"""The learner: the single-process Agent, fed by exact prioritized sampling over all replay shards, with prefetching.
 
 Exact global prioritization. One buffer of N transitions draws a batch of B by
 cutting [0, T) into B equal strata and drawing one target in each. Over K
@@ -385,8 +385,8 @@ class Learner:
 
     With ``prefetch`` = k >= 1 a thread draws the batches, k at a time (one call per shard for all k), and keeps
     them ready: while an update runs on one batch, the thread asks the shards for the next ones and waits for
-    them, so the hop and what Ray's calls cost the driver (about a millisecond here) overlap the gradient step
-    instead of adding to it (torch computes without holding the GIL). With 0 each step asks, waits, then
+    them, so the hop and what Ray's calls cost the driver (bench/results/distributed.md) overlap the gradient
+    step instead of adding to it (torch computes without holding the GIL). With 0 each step asks, waits, then
     updates.
     """
 

@@ -12,7 +12,7 @@ removed node's actors are restarted elsewhere soon.
         cluster.remove_node(cluster.workers[0])
         cluster.add_node()
 
-The head node is the one a driver on this machine connects through; it is
+The head node is the one a driver on the same machine connects through; it is
 never removed (losing it is losing the cluster: docs/distributed.md).
 """
 
@@ -28,13 +28,13 @@ from . import import_ray
 __all__ = ["LocalCluster"]
 
 # What the head's GCS waits before it declares a node dead: 10 missed checks, 1 s apart (Ray's default: 5, 3 s
-# apart after a 5 s delay). 4 checks 0.5 s apart declared living nodes dead on this 2-core machine under load.
+# apart after a 5 s delay). Fewer, closer checks declared living nodes dead under CI's load (docs/distributed.md).
 _HEALTH_CHECKS = {"health_check_initial_delay_ms": 0, "health_check_period_ms": 1000,
                   "health_check_failure_threshold": 10}
 
 
 class LocalCluster:
-    """``nodes`` Ray nodes on this machine (a head and ``nodes - 1`` workers), ``cpus_per_node`` CPUs each."""
+    """``nodes`` Ray nodes on the local machine (a head and ``nodes - 1`` workers), ``cpus_per_node`` CPUs each."""
 
     def __init__(self, nodes: int = 3, cpus_per_node: int = 2, *, object_store_mib: int = 100,
                  connect: bool = True) -> None:

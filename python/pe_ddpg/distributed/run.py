@@ -453,8 +453,8 @@ def _spread(count: int) -> list[Any]:
     """Where each of ``count`` actors goes: the cluster's living nodes with a CPU in turn, each as a soft preference
     (Ray places one elsewhere when its node cannot take it, and restarts it elsewhere when its node is lost).
 
-    Ray's own "SPREAD" strategy is a best effort that put both shards and an actor on one of three nodes here, with
-    another node holding one actor; Ray's default packs a node until it is half busy.
+    Ray's own "SPREAD" strategy is a best effort that can leave a node holding several of them while another
+    holds none (docs/distributed.md); Ray's default packs a node until it is half busy.
     """
     living = [node for node in ray.nodes()  # type: ignore[no-untyped-call]
               if node.get("Alive") and node.get("Resources", {}).get("CPU", 0) > 0]
