@@ -189,7 +189,7 @@ def test_the_critic_takes_the_action_at_the_layer_asked(tmp_path: Path) -> None:
 def test_agent_arguments_are_checked() -> None:
     with pytest.raises(ValueError, match="critic_loss must be one of"):
         make_td3(critic_loss="l1")
-    with pytest.raises(ValueError, match="policy_delay must be an integer >= 1"):
+    with pytest.raises(ValueError, match="policy_delay must be positive, got 0"):
         make_td3(policy_delay=0)
     with pytest.raises(ValueError, match="target_noise must be a finite number >= 0"):
         make_td3(target_noise=-0.1)

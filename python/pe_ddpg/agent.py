@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import copy
 import io
-import math
 import os
 import sys
 from collections.abc import Iterable, Iterator
@@ -40,7 +39,16 @@ import numpy as np
 import torch
 
 from ._files import atomic_write
-from .config import Config, ConfigError, CriticLoss, Device, FinalLayerInit, WeightNormalization
+from .config import (
+    Config,
+    ConfigError,
+    CriticLoss,
+    Device,
+    FinalLayerInit,
+    WeightNormalization,
+    check_non_negative,
+    check_setting,
+)
 from .networks import Actor, Critic
 
 __all__ = ["Agent", "BatchLike", "UpdateResult"]
@@ -93,19 +101,18 @@ class Agent:
                  twin_critics: bool = False, policy_delay: int = 1, target_noise: float = 0.0,
                  target_noise_clip: float = 0.5, critic_loss: CriticLoss = "mse", loss_alpha: float = 0.4,
                  device: Device = "cpu") -> None:
-        for name, choice, allowed in (("weight_normalization", weight_normalization, WeightNormalization),
-                                      ("critic_loss", critic_loss, CriticLoss), ("device", device, Device)):
-            if choice not in get_args(allowed):
-                raise ValueError(f"{name} must be one of {get_args(allowed)}, got {choice!r}")
+        # The settings' own checks, the ones Config runs (an Agent is also made without one); critic_loss and
+        # loss_alpha are the agent's own, derived from the algorithm and alpha.
+        for name, value in (("weight_normalization", weight_normalization), ("device", device),
+                            ("policy_delay", policy_delay), ("target_noise", target_noise),
+                            ("target_noise_clip", target_noise_clip)):
+            check_setting(name, value)
+        if critic_loss not in get_args(CriticLoss):
+            raise ValueError(f"critic_loss must be one of {', '.join(get_args(CriticLoss))}; got {critic_loss!r}")
+        check_non_negative("loss_alpha", loss_alpha)
         if device == "cuda" and not torch.cuda.is_available():
             raise ConfigError(f"device='cuda', but torch {torch.__version__} finds no CUDA device "
                               f"(built with CUDA {torch.version.cuda})")
-        if not (isinstance(policy_delay, int) and policy_delay >= 1):
-            raise ValueError(f"policy_delay must be an integer >= 1, got {policy_delay!r}")
-        for name, value in (("target_noise", target_noise), ("target_noise_clip", target_noise_clip),
-                            ("loss_alpha", loss_alpha)):
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         self.hyperparameters = {"obs_dim": obs_dim, "act_dim": act_dim, "hidden_sizes": tuple(hidden_sizes),
                                 "critic_action_layer": critic_action_layer,
                                 "final_layer_init": final_layer_init, "actor_lr": actor_lr,

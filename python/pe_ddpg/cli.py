@@ -17,7 +17,7 @@ from typing import Any, cast, get_args
 
 from .buffers import BufferFileError
 from .checkpoint import CheckpointError
-from .config import PRESETS, Algorithm, Config, ConfigError, Prioritization, preset
+from .config import PARTS, PRESETS, Algorithm, Config, ConfigError, Prioritization, preset, settings
 from .run_folder import require_folder_path
 from .study import StudyError
 
@@ -126,13 +126,22 @@ def config_from_options(options: argparse.Namespace) -> Config:
     return preset(options.preset, **changes)
 
 
+def settings_text(config: Config) -> str:
+    """Every setting with its value in ``config`` and its description, grouped by part (``--list-settings``)."""
+    lines: list[str] = []
+    for part in PARTS:
+        members = [info for info in settings().values() if info.part is part]
+        lines += [f"# {part.title}", *(f"{info.name} = {getattr(config, info.name)!r}\n    {info.doc}"
+                                       for info in members), ""]
+    return "\n".join(lines)
+
+
 def _train(options: argparse.Namespace) -> int:
     from .train import train
 
     config = config_from_options(options)
     if options.list_settings:
-        for name, doc in Config.field_docs().items():
-            print(f"{name} = {getattr(config, name)!r}\n    {doc}")
+        print(settings_text(config), end="")
         return 0
     if options.resume and options.out is None:
         raise ConfigError("--resume needs --out, the run folder to continue")

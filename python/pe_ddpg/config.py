@@ -16,11 +16,11 @@ import itertools
 import math
 import numbers
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Literal, get_args
+from typing import Any, Literal, TypeVar, get_args
 
-__all__ = ["PRESETS", "Config", "ConfigError", "preset"]
+__all__ = ["PARTS", "PRESETS", "Config", "ConfigError", "Part", "Setting", "check_setting", "preset", "settings"]
 
 Algorithm = Literal["ddpg", "pe-ddpg", "td3", "pe-td3"]
 Prioritization = Literal["proportional", "rank", "lap", "pal"]
@@ -32,272 +32,307 @@ Device = Literal["cpu", "cuda"]
 RealtimeLearner = Literal["async", "sequential"]
 
 
-# Settings that change what a run writes, not what it computes.
-OUTPUT_SETTINGS = ("checkpoint_every", "keep_checkpoints", "tensorboard", "eval_every", "eval_episodes")
-# Settings that only prioritized replay reads. (beta_start is not one: the beta
-# schedule is recorded in episodes.csv, whichever the replay.)
-PRIORITIZATION_SETTINGS = ("prioritization", "alpha", "priority_eps", "weight_normalization")
-# Settings that only TD3's learner reads.
-TD3_SETTINGS = ("policy_delay", "target_noise", "target_noise_clip")
-# Settings that only a real-time run (realtime set) reads.
-REALTIME_SETTINGS = ("realtime_learner",)
-# Settings that only a distributed run (actors set) reads.
-DISTRIBUTED_SETTINGS = ("shards", "ray_address", "weight_sync_every", "chunk_size", "samples_per_insert",
-                        "ratio_tolerance", "learner_prefetch", "actor_noise_spread", "remote_timeout",
-                        "startup_timeout")
-
-
 class ConfigError(ValueError):
     """A setting that cannot work, with the reason."""
 
 
 @dataclass(frozen=True)
+class Part:
+    """A part of a run, which each setting belongs to: ``--list-settings`` and the docs group the settings by it,
+    and the resume check and :meth:`Config.computed_differences` read what it says about them."""
+
+    key: str
+    title: str
+    computes: bool = True
+    """False: its settings change what a run writes, not what it computes."""
+    resumable: bool = False
+    """Whether its settings may differ between a checkpoint and the run that resumes it."""
+    switch: str | None = None
+    """The setting that turns the part on (None: the part is always on); the others are read only when it is set."""
+    only_for: Callable[[Config], bool] | None = None
+    """Whether a run with these settings reads the part's settings at all (None: whenever the part is on)."""
+
+    def read_by(self, config: Config) -> bool:
+        """Whether a run with ``config`` reads this part's settings (its switch is always read)."""
+        if self.switch is not None and getattr(config, self.switch) is None:
+            return False
+        return self.only_for is None or self.only_for(config)
+
+
+RUN = Part("run", "The run: algorithm, task, seed and budget")
+NETWORKS = Part("networks", "The networks")
+LEARNER = Part("learner", "The learner's updates")
+TD3 = Part("td3", "TD3's learner (read by td3 and pe-td3 only)", only_for=lambda config: config.twin_delayed)
+REPLAY = Part("replay", "Replay")
+PRIORITIZATION = Part("prioritization", "Prioritized replay (read by the pe- algorithms only)",
+                      only_for=lambda config: config.algo.startswith("pe-"))
+EXPLORATION = Part("exploration", "Exploration")
+COMPUTE = Part("compute", "Computation")
+OUTPUTS = Part("outputs", "Outputs: what a run writes, not what it computes", computes=False, resumable=True)
+REALTIME = Part("realtime", "Real time (with realtime set)", switch="realtime")
+DISTRIBUTED = Part("distributed", "Ape-X on Ray (with actors set)", switch="actors")
+PARTS = (RUN, NETWORKS, LEARNER, TD3, REPLAY, PRIORITIZATION, EXPLORATION, COMPUTE, OUTPUTS, REALTIME, DISTRIBUTED)
+
+_T = TypeVar("_T")
+Rule = Callable[[str, Any], None]
+
+
+def setting(default: _T, part: Part, *, check: Rule | None = None, resumable: bool | None = None) -> _T:
+    """A field of :class:`Config`: its default, its part, the rule its value must meet (checked when it is not
+    None), and whether it may change on resume (default: as its part)."""
+    metadata = {"part": part, "check": check, "resumable": part.resumable if resumable is None else resumable}
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def check_positive(name: str, value: float) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        raise ConfigError(f"{name} must be positive, got {value!r}")
+
+
+def check_non_negative(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value >= 0.0):
+        raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+
+
+def check_unit_interval(name: str, value: float) -> None:
+    if not 0.0 <= value <= 1.0:
+        raise ConfigError(f"{name} must be in [0.0, 1.0], got {value!r}")
+
+
+def positive_finite(value: Any, name: str, unit: str = "") -> float:
+    """``value`` as a float if it is a finite real number above 0 (a bool is not one); ConfigError otherwise."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 < float(value) < math.inf:
+        raise ConfigError(f"{name} must be a finite number{' of ' + unit if unit else ''} above 0, got {value!r}")
+    return float(value)
+
+
+def _check_seconds(name: str, value: float) -> None:
+    positive_finite(value, name, "seconds")
+
+
+def _check_seed(name: str, value: int) -> None:
+    if not 0 <= value < 2**63:  # torch.manual_seed takes a 64-bit signed integer
+        raise ConfigError(f"{name} must be in [0, 2**63), got {value}")
+
+
+def _check_hidden_sizes(name: str, value: tuple[int, ...]) -> None:
+    if len(value) != 2:
+        raise ConfigError(f"{name} needs two layer sizes, got {value!r}")
+    for size in value:
+        check_positive(name, size)
+
+
+def _check_action_layer(name: str, value: int) -> None:
+    if value not in (1, 2):
+        raise ConfigError(f"{name} must be 1 or 2, got {value!r}")
+
+
+def _check_tau(name: str, value: float) -> None:
+    check_unit_interval(name, value)
+    if value == 0.0:
+        raise ConfigError(f"{name} must be positive: with tau = 0 the targets never learn")
+
+
+def _check_learner_prefetch(name: str, value: int) -> None:
+    if value < 0:
+        raise ConfigError(f"{name} must be >= 0, got {value}")
+
+
+def _check_noise_spread(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value >= 1.0):
+        raise ConfigError(f"{name} must be a finite number >= 1, got {value!r}")
+
+
+@dataclass(frozen=True)
 class Config:
-    """Everything a training run depends on; the defaults are the ``default`` preset."""
+    """Everything a training run depends on; the defaults are the ``default`` preset.
 
-    algo: Algorithm = "pe-ddpg"
-    """``pe-ddpg``: prioritized replay with importance weights (Algorithm 1 of the thesis); ``ddpg``: uniform replay;
-    ``td3`` and ``pe-td3``: the same with TD3's learner (twin critics, delayed actor, target smoothing)."""
+    Each setting belongs to a :class:`Part` (``pe-ddpg train --list-settings`` lists them by part) and is checked
+    here, once: a Config that exists holds settings that can work together.
+    """
 
-    prioritization: Prioritization = "proportional"
-    """What the PE- algorithms prioritize with. ``proportional`` (Schaul et al., 2016; the thesis): P(i) in
-    proportion to (|delta| + eps)^alpha, with importance weights. ``rank`` (Schaul et al.): P(i) in proportion to
-    rank(i)^-alpha, rank 1 the largest |delta|, with importance weights (their alpha 0.7, beta 0.5). ``lap``
-    (Fujimoto et al., 2020): P(i) in proportion to max(|delta| + eps, 1)^alpha, the Huber critic loss and no
-    importance weights (their alpha 0.4). ``pal`` (same authors): uniform sampling with the prioritized
-    approximation loss, which has LAP's expected gradient (alpha 0.4). Every variant reads ``alpha`` and
-    ``beta_start`` as set (0.6 and 0.4 unless changed); ``pe-ddpg study`` applies the published values quoted here,
-    a single run takes them from ``--set alpha=...``."""
+    algo: Algorithm = setting("pe-ddpg", RUN)
+    """``ddpg`` (uniform replay), ``pe-ddpg`` (prioritized replay with importance weights, the thesis's Algorithm 1),
+    or ``td3`` and ``pe-td3``, the same with TD3's learner (twin critics, delayed actor, target smoothing)."""
 
-    env_id: str = "Pendulum-v1"
-    """A gymnasium environment id; it needs Box observations and a bounded Box action space."""
+    env_id: str = setting("Pendulum-v1", RUN)
+    """A gymnasium task id, with Box observations and a bounded Box action space."""
 
-    seed: int = 0
-    """Seeds torch, the environment, the exploration noise and the replay buffer: one seed, one run."""
+    seed: int = setting(0, RUN, check=_check_seed)
+    """Seeds torch, the task, the exploration noise and the replay buffer (one seed, one run); in [0, 2**63)."""
 
-    episodes: int = 100
-    """Training episodes (the run's budget unless ``steps`` is set)."""
+    episodes: int = setting(100, RUN, check=check_positive, resumable=True)
+    """Training episodes, >= 1: the run's budget unless ``steps`` is set."""
 
-    steps: int | None = None
-    """When set, the run's budget in environment steps instead of episodes: the run ends at this step, cutting the
-    episode in progress (recorded as an episode), and beta is annealed over these steps. For tasks whose episodes
-    end early (Hopper), where an episode budget would mean unequal amounts of experience."""
+    steps: int | None = setting(None, RUN, check=check_positive, resumable=True)
+    """The budget in environment steps instead, >= 1, cutting the last episode (for tasks whose episodes end early,
+    such as Hopper, where episodes would give unequal experience); beta anneals over it. None: ``episodes``."""
 
-    max_episode_steps: int | None = None
-    """Steps after which an episode is truncated; None keeps the environment's own limit (200 on Pendulum)."""
+    max_episode_steps: int | None = setting(None, RUN, check=check_positive)
+    """Steps after which an episode is truncated, >= 1; None keeps the task's own limit (200 on Pendulum-v1)."""
 
-    hidden_sizes: tuple[int, int] = (400, 300)
-    """Units of the two hidden layers of actor and critic (Lillicrap et al., 2016)."""
+    hidden_sizes: tuple[int, int] = setting((400, 300), NETWORKS, check=_check_hidden_sizes)
+    """Units of the two hidden layers of actor and critic, each >= 1 (Lillicrap et al., 2016)."""
 
-    critic_action_layer: int = 2
+    critic_action_layer: int = setting(2, NETWORKS, check=_check_action_layer)
     """The critic's layer the action enters: 2, beside the first hidden layer's output (Lillicrap et al.'s DDPG, the
     thesis), or 1, with the observation (Fujimoto et al.'s TD3)."""
 
-    final_layer_init: FinalLayerInit = "lillicrap"
-    """How the output layers of actor and critic start: ``lillicrap``, uniform in +-3e-3 (Lillicrap et al., 2016),
-    so that the first actions and Q-values are near 0; or ``fan_in``, uniform in +-1/sqrt(fan-in) as the hidden
-    layers (PyTorch's default for a linear layer, which TD3's reference code and Stable-Baselines3 keep)."""
+    final_layer_init: FinalLayerInit = setting("lillicrap", NETWORKS)
+    """The output layers' start: ``lillicrap``, uniform in +-3e-3, so that the first actions and Q-values are near 0;
+    or ``fan_in``, uniform in +-1/sqrt(fan-in), PyTorch's default (TD3's reference code, Stable-Baselines3)."""
 
-    actor_lr: float = 1e-3
-    """Adam learning rate of the actor."""
+    actor_lr: float = setting(1e-3, LEARNER, check=check_positive)
+    """Adam's learning rate for the actor, > 0."""
 
-    critic_lr: float = 1e-3
-    """Adam learning rate of the critic."""
+    critic_lr: float = setting(1e-3, LEARNER, check=check_positive)
+    """Adam's learning rate for the critic, > 0."""
 
-    critic_weight_decay: float = 0.0
-    """L2 weight decay of the critic (Adam's weight_decay)."""
+    critic_weight_decay: float = setting(0.0, LEARNER, check=check_non_negative)
+    """The critic's L2 weight decay (Adam's weight_decay), >= 0."""
 
-    gamma: float = 0.99
-    """Discount factor."""
+    gamma: float = setting(0.99, LEARNER, check=check_unit_interval)
+    """The discount factor, in [0, 1]."""
 
-    n_step: int = 1
-    """Rewards summed into each stored transition: the target is r_t + ... + gamma^(k-1) r_(t+k-1) +
-    gamma^k Q'(s_(t+k)), k = n_step but at the end of an episode, where a termination cuts the sum and the
-    bootstrap, and a time limit cuts the sum and bootstraps from the last state with gamma^k for the k steps summed
-    (pe_ddpg.nstep). 1 is the one-step target of DDPG, TD3 and the thesis."""
+    n_step: int = setting(1, LEARNER, check=check_positive)
+    """Rewards summed into each stored transition, >= 1, the target bootstrapping with gamma^k after k of them
+    (pe_ddpg.nstep; an episode's end cuts the sum). 1: the one-step target of DDPG, TD3 and the thesis."""
 
-    tau: float = 5e-3
-    """Soft target update: target <- tau * online + (1 - tau) * target, after every actor update."""
+    tau: float = setting(5e-3, LEARNER, check=_check_tau)
+    """Soft target update, in (0, 1]: target <- tau * online + (1 - tau) * target, after every actor update."""
 
-    policy_delay: int = 2
-    """TD3: the actor and the targets are updated after every policy_delay-th critic update (DDPG: every one)."""
+    batch_size: int = setting(256, LEARNER, check=check_positive)
+    """Transitions per minibatch (N of Algorithm 1), >= 1 and at most buffer_size."""
 
-    target_noise: float = 0.2
-    """TD3: standard deviation of the Gaussian noise added to the target action (actions span [-1, 1])."""
+    replay_period: int = setting(1, LEARNER, check=check_positive)
+    """K of Algorithm 1: one minibatch update every K environment steps, >= 1."""
 
-    target_noise_clip: float = 0.5
-    """TD3: that noise is clipped to [-target_noise_clip, target_noise_clip]."""
+    learning_starts: int = setting(1000, LEARNER)
+    """The step at which updates begin, >= 0 and at least n_step (the buffer must hold a transition)."""
 
-    batch_size: int = 256
-    """Minibatch size N."""
+    policy_delay: int = setting(2, TD3, check=check_positive)
+    """Critic updates per update of the actor and the targets, >= 1 (DDPG: every one)."""
 
-    buffer_size: int = 1_000_000
-    """Replay buffer capacity Z."""
+    target_noise: float = setting(0.2, TD3, check=check_non_negative)
+    """Standard deviation of the Gaussian noise added to the target action, >= 0, in action units ([-1, 1])."""
 
-    replay_period: int = 1
-    """K of Algorithm 1: one minibatch update every K environment steps."""
+    target_noise_clip: float = setting(0.5, TD3, check=check_non_negative)
+    """That noise is clipped to [-target_noise_clip, target_noise_clip], >= 0."""
 
-    random_steps: int = 1000
-    """Steps at the start of the run that take uniformly random actions instead of the policy's."""
+    buffer_size: int = setting(1_000_000, REPLAY, check=check_positive)
+    """Replay capacity Z in transitions, >= 1; once full, each new transition overwrites the oldest."""
 
-    learning_starts: int = 1000
-    """Step at which updates begin (it must leave at least one transition in the buffer)."""
+    beta_start: float = setting(0.4, REPLAY, check=check_unit_interval)
+    """Importance-sampling exponent at the start, in [0, 1], annealed linearly to 1 at the last step (Schaul et al.,
+    2016); recorded in episodes.csv whatever the replay."""
 
-    alpha: float = 0.6
-    """Prioritization exponent: P(i) is proportional to (|delta_i| + eps) ** alpha; 0 is uniform (Schaul et al., 2016).
-    """
+    prioritization: Prioritization = setting("proportional", PRIORITIZATION)
+    """``proportional`` (Schaul et al., 2016; the thesis), ``rank`` (by the rank of |delta|), ``lap`` or ``pal``
+    (Fujimoto et al., 2020: LAP's priorities and Huber loss, or PAL's uniform sampling and loss); docs/learners.md."""
 
-    beta_start: float = 0.4
-    """Importance-sampling exponent at the start; annealed linearly to 1 at the last step (Schaul et al., 2016)."""
+    alpha: float = setting(0.6, PRIORITIZATION, check=check_non_negative)
+    """Prioritization exponent, >= 0: P(i) in proportion to (|delta_i| + eps)^alpha; 0 is uniform. 0.6 is Schaul et
+    al.'s for proportional replay; ``pe-ddpg study`` sets each variant's published value."""
 
-    priority_eps: float = 1e-6
-    """Added to |delta| so that no transition's priority is zero."""
+    priority_eps: float = setting(1e-6, PRIORITIZATION, check=check_non_negative)
+    """Added to |delta| so that no transition's priority is zero, >= 0."""
 
-    weight_normalization: WeightNormalization = "buffer"
-    """How the importance weights (N P(i))^-beta are scaled to at most 1: ``buffer`` divides by their maximum over
-    the whole buffer (Schaul et al.; what the buffer returns), ``batch`` by the minibatch's maximum (the thesis's
-    Algorithm 1 can be read either way: its max_i may run over the minibatch). With the buffer's maximum, one
-    transition of tiny |delta| makes every other weight small; docs/reproduction.md shows what that does next to
-    the critic's weight decay."""
+    weight_normalization: WeightNormalization = setting("buffer", PRIORITIZATION)
+    """What scales the weights (N P(i))^-beta to at most 1: ``buffer``, their maximum over the whole buffer (Schaul
+    et al.), or ``batch``, the minibatch's (the thesis can be read either way; docs/reproduction.md)."""
 
-    noise: NoiseKind = "gaussian"
-    """Exploration noise added to the policy's action: ``gaussian`` (independent per step) or ``ou`` (Ornstein-
-    Uhlenbeck)."""
+    random_steps: int = setting(1000, EXPLORATION)
+    """Steps at the start of the run that act uniformly at random instead of by the policy, >= 0."""
 
-    noise_sigma: float = 0.1
-    """Noise scale, in units of half the action range (actions are rescaled to [-1, 1])."""
+    noise: NoiseKind = setting("gaussian", EXPLORATION)
+    """Noise added to the policy's action: ``gaussian``, independent per step, or ``ou``, Ornstein-Uhlenbeck."""
 
-    noise_theta: float = 0.15
-    """Mean reversion of the Ornstein-Uhlenbeck noise, per step."""
+    noise_sigma: float = setting(0.1, EXPLORATION, check=check_non_negative)
+    """The noise's scale, >= 0, in units of half the action range (actions are rescaled to [-1, 1])."""
 
-    torch_threads: int = 1
-    """Threads torch may use; 1 is fastest for these small networks and keeps runs bit-reproducible."""
+    noise_theta: float = setting(0.15, EXPLORATION, check=check_non_negative)
+    """Mean reversion of the Ornstein-Uhlenbeck noise per step, >= 0."""
 
-    flush_denormals: bool = True
-    """Flush subnormal floats to zero in torch's CPU kernels. Adam's moments of weights whose gradient is exactly zero
-    (dead ReLU units) decay into the subnormal range within a few hundred steps, and x86 CPUs compute on
-    subnormals far more slowly: without this, steps slow down after a few thousand (docs/presets.md)."""
+    torch_threads: int = setting(1, COMPUTE, check=check_positive)
+    """Threads torch may use, >= 1; 1 is fastest for these small networks and keeps runs bit-reproducible."""
 
-    checkpoint_every: int = 10
-    """Episodes between checkpoints (a checkpoint is also written when the run ends or is stopped)."""
+    flush_denormals: bool = setting(True, COMPUTE)
+    """Flush subnormal floats to zero in torch's CPU kernels: Adam's moments of dead ReLU units decay into that range,
+    where x86 CPUs compute far more slowly, and steps slow down after a few thousand (docs/presets.md)."""
 
-    keep_checkpoints: int = 2
-    """Checkpoints kept in the run folder; older ones are deleted."""
+    device: Device = setting("cpu", COMPUTE, resumable=True)
+    """Where the learner's networks train: ``cpu``, or ``cuda`` (a CUDA build of torch and a GPU); acting always runs
+    on the CPU."""
 
-    tensorboard: bool = False
+    checkpoint_every: int = setting(10, OUTPUTS, check=check_positive)
+    """Episodes between checkpoints, >= 1; one is also written when the run ends or is stopped."""
+
+    keep_checkpoints: int = setting(2, OUTPUTS, check=check_positive)
+    """Checkpoints kept in the run folder, >= 1; older ones are deleted."""
+
+    tensorboard: bool = setting(False, OUTPUTS)
     """Also write TensorBoard scalars (needs the ``tensorboard`` package)."""
 
-    eval_every: int | None = None
-    """Environment steps between evaluations: ``eval_episodes`` episodes of the deterministic policy, without noise,
-    on an instance of the task of its own, seeded apart from the training one (as the TD3 and LAP papers and
-    Stable-Baselines3's EvalCallback report), written to evaluations.csv; also once at the end of the run. None:
-    no evaluation. Evaluating changes nothing that training computes."""
+    eval_every: int | None = setting(None, OUTPUTS, check=check_positive)
+    """Environment steps between evaluations of the noiseless policy on a task of its own, and one at the end, into
+    evaluations.csv (as TD3's and LAP's papers report); None: none. Training computes the same either way."""
 
-    eval_episodes: int = 10
-    """Episodes per evaluation (with eval_every)."""
+    eval_episodes: int = setting(10, OUTPUTS, check=check_positive)
+    """Episodes per evaluation, >= 1."""
 
-    realtime: float | None = None
-    """Seconds per control period: the task becomes a plant that advances with wall time (pe_ddpg.realtime),
-    stepping every period with the action in force, whether or not the agent has decided; a task that integrates
-    with a settable dt (Pendulum-v1) integrates over the period, its episodes lasting the same plant time. Timing
-    decides what the learner sees, so a real-time run is not bit-reproducible. None: Algorithm 1's loop, the task
-    waiting for the agent."""
+    realtime: float | None = setting(None, REALTIME, check=_check_seconds)
+    """Seconds per control period, > 0: the task becomes a plant stepping with wall time on the action in force
+    (pe_ddpg.realtime), not bit-reproducible. None: Algorithm 1's loop, the task waiting for the agent."""
 
-    realtime_learner: RealtimeLearner = "async"
-    """With realtime: ``async``, a learner thread that updates as fast as it can from the same replay while the
-    control loop keeps its period (Yuan & Mahmood, 2022); ``sequential``, Algorithm 1's updates inside the control
-    loop, each step waiting for its update (for comparison)."""
+    realtime_learner: RealtimeLearner = setting("async", REALTIME)
+    """``async``: a learner thread updates as fast as it can beside the control loop (Yuan & Mahmood, 2022);
+    ``sequential``: Algorithm 1's updates inside the loop, each step waiting for its own (for comparison)."""
 
-    device: Device = "cpu"
-    """Where the learner's networks live and train: ``cpu``, or ``cuda`` (a CUDA build of torch and a GPU). Acting
-    in the environment always runs on the CPU."""
+    actors: int | None = setting(None, DISTRIBUTED, check=check_positive, resumable=True)
+    """N >= 1: Ape-X on Ray (the ``ray`` extra), N rollout actors feeding prioritized replay shards that one learner
+    samples (docs/distributed.md). None: the single-process loop."""
 
-    actors: int | None = None
-    """None: the single-process loop above (Algorithm 1). N: Ape-X on Ray (the ``ray`` extra): N rollout actors, each
-    with its own environment and exploration noise, feed prioritized replay shards from which one learner samples
-    (docs/distributed.md)."""
+    shards: int = setting(1, DISTRIBUTED, check=check_positive)
+    """Replay shards (Ray actors) that buffer_size is split across, >= 1."""
 
-    shards: int = 1
-    """With actors: the replay shards (Ray actors) that buffer_size is split across."""
+    ray_address: str | None = setting(None, DISTRIBUTED, resumable=True)
+    """The Ray cluster to join (``auto``, ``host:port`` or ``ray://host:port``); None starts a local one for the run,
+    on the loopback address, and stops it at the end."""
 
-    ray_address: str | None = None
-    """With actors: the Ray cluster to join (``auto``, ``host:port`` or ``ray://host:port``); None starts a local one
-    for the run, on the loopback address, and stops it at the end."""
+    weight_sync_every: int = setting(100, DISTRIBUTED, check=check_positive, resumable=True)
+    """Learner updates between copies of the networks to the actors, >= 1."""
 
-    weight_sync_every: int = 100
-    """With actors: learner updates between copies of the networks to the actors (one object-store put, N gets)."""
+    chunk_size: int = setting(50, DISTRIBUTED, check=check_positive, resumable=True)
+    """Environment steps an actor takes per rollout call, >= 1; their transitions go to a shard in one insert."""
 
-    chunk_size: int = 50
-    """With actors: environment steps an actor takes per rollout call; their transitions, with their initial
-    priorities, go to a shard in one insert (the driver hands them on)."""
+    samples_per_insert: float | None = setting(None, DISTRIBUTED, check=check_positive)
+    """Transitions the learner samples per transition inserted, > 0, as Reverb's SampleToInsertRatio; None: the
+    single-process loop's ratio, batch_size / replay_period."""
 
-    samples_per_insert: float | None = None
-    """With actors: transitions the learner samples per transition inserted, as Reverb's SampleToInsertRatio (the
-    learner waits whenever it would sample more); None is the single-process loop's ratio, batch_size /
-    replay_period."""
+    ratio_tolerance: float | None = setting(1000.0, DISTRIBUTED, resumable=True)
+    """Transitions the actors may run ahead of samples_per_insert before they wait, >= chunk_size (1000 learns as the
+    single-process loop does: bench/results/distributed.md). None (--free-actors): they never wait, as in Ape-X."""
 
-    ratio_tolerance: float | None = 1000.0
-    """With actors: the actors wait while they are more than this many transitions ahead of what the learner has
-    sampled at samples_per_insert, which holds the replay ratio near the single-process loop's (Acme's choice; 1000
-    learns Pendulum-v1 as that loop does, bench/results/distributed.md). At least chunk_size. None (--free-actors):
-    the actors never wait, as in Ape-X, for a plant whose control loop cannot pause; on a fast simulator they then
-    outrun the learner, which does a fraction of the updates per step."""
+    learner_prefetch: int = setting(8, DISTRIBUTED, check=_check_learner_prefetch, resumable=True)
+    """Batches a learner thread draws ahead, >= 0, in one call per shard, so that Ray's hop overlaps the updates; 8
+    makes half the calls of 4 (bench/results/distributed.md). 0: each batch drawn when the update needs it."""
 
-    learner_prefetch: int = 8
-    """With actors: batches a thread of the learner draws ahead, in one call per shard, so that the remote hop
-    overlaps the gradient steps; 0 draws each batch when the update needs it. What is left over is Ray's cost per
-    call, which 8 batches a call halve against 4 (bench/results/distributed.md). The priorities of a batch reach
-    its shard with the next call there, so a draw uses priorities at most about 2 x 8 updates old (Ape-X's are
-    older)."""
+    actor_noise_spread: float = setting(2.0, DISTRIBUTED, check=_check_noise_spread)
+    """Actor i of N explores with noise_sigma * spread ** (2 i / (N - 1) - 1), >= 1: each its own noise, as in Ape-X,
+    geometrically from noise_sigma / spread to noise_sigma * spread. 1: all at noise_sigma."""
 
-    actor_noise_spread: float = 2.0
-    """With actors: actor i of N explores with noise_sigma * spread ** (2 i / (N - 1) - 1), from noise_sigma / spread
-    to noise_sigma * spread, geometrically (Ape-X gives every actor its own exploration); 1 gives all noise_sigma."""
+    remote_timeout: float = setting(60.0, DISTRIBUTED, check=check_positive, resumable=True)
+    """Seconds a call to a Ray actor may take before it counts as failed, > 0."""
 
-    remote_timeout: float = 60.0
-    """With actors: seconds a call to a Ray actor may take before it counts as failed (no call waits longer)."""
-
-    startup_timeout: float = 300.0
-    """With actors: seconds the run's shards and actors may take to start (placed on a node, their process started,
-    their constructor run) before the run gives up, saying which were not placed and which were still starting.
-    On a busy cluster whose workers run at Ray's nice 15, starting can take minutes (docs/distributed.md)."""
+    startup_timeout: float = setting(300.0, DISTRIBUTED, check=check_positive, resumable=True)
+    """Seconds the shards and actors may take to start (placed, their process started) before the run gives up,
+    naming those not ready, > 0; on a busy cluster that can take minutes (docs/distributed.md)."""
 
     def __post_init__(self) -> None:
-        for setting in dataclasses.fields(self):
+        for field in dataclasses.fields(self):
             # Python's own types from here on (numpy's scalars do not go into config.json).
-            object.__setattr__(self, setting.name, _checked_value(setting.name, getattr(self, setting.name)))
-        _check_choice("algo", self.algo, Algorithm)
-        _check_choice("prioritization", self.prioritization, Prioritization)
-        _check_choice("noise", self.noise, NoiseKind)
-        _check_choice("weight_normalization", self.weight_normalization, WeightNormalization)
-        _check_choice("final_layer_init", self.final_layer_init, FinalLayerInit)
-        _check_choice("device", self.device, Device)
-        _check_choice("realtime_learner", self.realtime_learner, RealtimeLearner)
-        for name in ("episodes", "batch_size", "buffer_size", "replay_period", "torch_threads",
-                     "checkpoint_every", "keep_checkpoints", "policy_delay", "n_step", "eval_episodes"):
-            _check_positive(name, getattr(self, name))
-        for name in ("max_episode_steps", "steps", "eval_every"):
-            if getattr(self, name) is not None:
-                _check_positive(name, getattr(self, name))
-        if len(self.hidden_sizes) != 2:
-            raise ConfigError(f"hidden_sizes needs two layer sizes, got {self.hidden_sizes!r}")
-        for size in self.hidden_sizes:
-            _check_positive("hidden_sizes", size)
-        if self.critic_action_layer not in (1, 2):
-            raise ConfigError(f"critic_action_layer must be 1 or 2, got {self.critic_action_layer!r}")
-        for name in ("actor_lr", "critic_lr"):
-            _check_positive(name, getattr(self, name))
-        for name, low, high in (("gamma", 0.0, 1.0), ("tau", 0.0, 1.0), ("beta_start", 0.0, 1.0)):
-            value = getattr(self, name)
-            if not low <= value <= high:
-                raise ConfigError(f"{name} must be in [{low}, {high}], got {value!r}")
-        if self.tau == 0.0:
-            raise ConfigError("tau must be positive: with tau = 0 the targets never learn")
-        for name in ("critic_weight_decay", "alpha", "priority_eps", "noise_sigma", "noise_theta", "target_noise",
-                     "target_noise_clip"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+            value = check_setting(field.name, getattr(self, field.name))
+            object.__setattr__(self, field.name, value)
         if self.random_steps < 0 or self.learning_starts < 0:
             raise ConfigError("random_steps and learning_starts must be >= 0")
         if self.n_step > 1 and self.learning_starts < self.n_step:
@@ -305,8 +340,6 @@ class Config:
                               "the first transition is stored after n_step steps")
         if self.batch_size > self.buffer_size:
             raise ConfigError(f"batch_size ({self.batch_size}) is larger than buffer_size ({self.buffer_size})")
-        if not 0 <= self.seed < 2**63:  # torch.manual_seed takes a 64-bit signed integer
-            raise ConfigError(f"seed must be in [0, 2**63), got {self.seed}")
         self._check_realtime()
         self._check_distributed()
 
@@ -315,28 +348,17 @@ class Config:
             if self.realtime_learner != Config.realtime_learner:
                 raise ConfigError("realtime_learner: only for a real-time run; set realtime (--realtime PERIOD) too")
             return
-        if not (math.isfinite(self.realtime) and self.realtime > 0.0):
-            raise ConfigError(f"realtime must be a finite number of seconds above 0, got {self.realtime!r}")
         if self.actors is not None:
             raise ConfigError("realtime does not apply with actors: a real-time run drives one plant, with its "
                               "learner beside it in this process; drop --actors or --realtime")
 
     def _check_distributed(self) -> None:
-        for name in ("shards", "weight_sync_every", "chunk_size", "remote_timeout", "startup_timeout"):
-            _check_positive(name, getattr(self, name))
-        if self.learner_prefetch < 0:
-            raise ConfigError(f"learner_prefetch must be >= 0, got {self.learner_prefetch}")
-        if not (math.isfinite(self.actor_noise_spread) and self.actor_noise_spread >= 1.0):
-            raise ConfigError(f"actor_noise_spread must be a finite number >= 1, got {self.actor_noise_spread!r}")
-        if self.samples_per_insert is not None:
-            _check_positive("samples_per_insert", self.samples_per_insert)
         if self.actors is None:
             changed = [name for name in ("shards", "ray_address", "ratio_tolerance")
                        if getattr(self, name) != getattr(Config, name)]
             if changed:
                 raise ConfigError(f"{', '.join(changed)}: only for a distributed run; set actors too")
             return
-        _check_positive("actors", self.actors)
         if self.prioritized and self.prioritization == "rank":
             raise ConfigError("prioritization=rank does not apply with actors yet: sampling several shards as one "
                               "buffer needs positions in the sampling distribution, which only the proportional "
@@ -389,17 +411,9 @@ class Config:
     def computed_differences(self, other: Config) -> list[str]:
         """The settings that make a run with ``other`` compute other episodes than one with these (see
         :meth:`computes_the_same_as`), in field order."""
-        ignored = set(OUTPUT_SETTINGS)
-        if not self.algo.startswith("pe-"):
-            ignored |= set(PRIORITIZATION_SETTINGS)
-        if not self.twin_delayed:
-            ignored |= set(TD3_SETTINGS)
-        if self.actors is None:
-            ignored |= set(DISTRIBUTED_SETTINGS)
-        if self.realtime is None:
-            ignored |= set(REALTIME_SETTINGS)
         mine, theirs = self.to_dict(), other.to_dict()
-        return [key for key in mine if key not in ignored and mine[key] != theirs[key]]
+        return [key for key, info in settings().items() if mine[key] != theirs[key] and info.part.computes
+                and (key == info.part.switch or info.part.read_by(self))]
 
     def replace(self, **changes: Any) -> Config:
         """A copy with some settings changed (validated like the original)."""
@@ -429,7 +443,7 @@ class Config:
     @classmethod
     def field_docs(cls) -> dict[str, str]:
         """Each setting's docstring, read from this file's source."""
-        return _field_docs(cls.__qualname__)
+        return {name: info.doc for name, info in settings().items()}
 
     @classmethod
     def parse_setting(cls, assignment: str, option: str = "--set") -> tuple[str, Any]:
@@ -459,10 +473,43 @@ class Config:
             raise ConfigError(f"{option} {key}: cannot read {text!r} as {kind.base.__name__}") from None
 
 
-def _check_choice(name: str, value: str, choices: Any) -> None:
-    allowed = get_args(choices)
-    if value not in allowed:
-        raise ConfigError(f"{name} must be one of {', '.join(allowed)}; got {value!r}")
+# Each setting's own rule (None: its type and choices say it all), read once from the fields.
+_RULES: dict[str, Rule | None] = {field.name: field.metadata["check"] for field in dataclasses.fields(Config)}
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One setting of :class:`Config`, as the docs and ``--list-settings`` show it."""
+
+    name: str
+    part: Part
+    default: Any
+    doc: str
+    resumable: bool
+    """Whether it may differ between a checkpoint and the run that resumes it: how long the run goes on, what it
+    writes, or where and how fast it computes, not what it has computed."""
+
+
+@functools.cache
+def settings() -> dict[str, Setting]:
+    """Every setting of :class:`Config`, in field order, with its part and its one- or two-line description."""
+    docs = _field_docs(Config.__qualname__)
+    return {field.name: Setting(field.name, field.metadata["part"], field.default, docs[field.name],
+                                field.metadata["resumable"]) for field in dataclasses.fields(Config)}
+
+
+def check_setting(name: str, value: Any) -> Any:
+    """``value`` as setting ``name``'s Python type, after the checks that concern it alone (its type, its choices,
+    its range); ConfigError naming the setting otherwise. Config runs it for every field, and so does a class that
+    takes a setting's value directly (:class:`pe_ddpg.Agent`)."""
+    value = _checked_value(name, value)
+    kind = _setting_type(name)
+    if value is not None and kind.choices and value not in kind.choices:
+        raise ConfigError(f"{name} must be one of {', '.join(kind.choices)}; got {value!r}")
+    rule = _RULES[name]
+    if value is not None and rule is not None:
+        rule(name, value)
+    return value
 
 
 def _checked_value(name: str, value: Any) -> Any:
@@ -490,27 +537,25 @@ def _checked_value(name: str, value: Any) -> Any:
     raise ConfigError(f"{name} must be {wanted}{' or None' if kind.optional else ''}, got {value!r}")
 
 
-def _check_positive(name: str, value: float) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-        raise ConfigError(f"{name} must be positive, got {value!r}")
-
-
 @dataclass(frozen=True)
 class _SettingType:
     base: type
     optional: bool
+    choices: tuple[str, ...] = ()
 
 
 @functools.cache
 def _setting_type(key: str) -> _SettingType:
-    """The type a setting's text is read as (str for the Literal choices), and whether None is allowed."""
+    """The type a setting's text is read as (str for the Literal choices, which it lists), and whether None is
+    allowed."""
     hint = typing.get_type_hints(Config)[key]
     arguments = get_args(hint)
     optional = type(None) in arguments
     if optional:
         hint = next(argument for argument in arguments if argument is not type(None))
     base = typing.get_origin(hint) or hint
-    return _SettingType(base if isinstance(base, type) else str, optional)
+    choices = get_args(hint) if base is Literal else ()
+    return _SettingType(base if isinstance(base, type) else str, optional, choices)
 
 
 @functools.cache

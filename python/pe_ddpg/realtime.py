@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import copy
 import math
-import numbers
 import statistics
 import time
 from array import array
@@ -35,7 +34,7 @@ import numpy as np
 from gymnasium.wrappers import TransformReward
 
 from ._core import precise_wait
-from .config import ConfigError
+from .config import ConfigError, positive_finite
 
 __all__ = ["PROBE_STEPS", "Clock", "ManualClock", "RealTime", "Timing", "TimingSummary", "WallClock",
            "realtime_task", "task_at_rate", "task_with_period"]
@@ -77,7 +76,7 @@ class WallClock:
     """
 
     def __init__(self, spin: float = 0.001) -> None:
-        self.spin = _positive_finite(spin, "spin")
+        self.spin = positive_finite(spin, "spin")
 
     def now(self) -> float:
         return time.perf_counter()
@@ -214,7 +213,7 @@ class RealTime(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
     def __init__(self, env: gym.Env[ObsType, ActType], period: float | None = None, *,
                  clock: Clock | None = None) -> None:
         super().__init__(env)
-        self.period = _positive_finite(_own_dt(env, "give the real-time period") if period is None else period,
+        self.period = positive_finite(_own_dt(env, "give the real-time period") if period is None else period,
                                         "period")
         self.clock: Clock = WallClock() if clock is None else clock
         self.timing = Timing(self.period)
@@ -293,7 +292,7 @@ def task_at_rate(env_id: str, hz: float, *, scale_reward: bool = True, **make_kw
     same behaviour; scaled, a return is the same integral of cost over plant time at any rate and compares with the
     task's published returns. At the task's own rate it is the task unchanged. ``make_kwargs`` go to gym.make.
     """
-    return task_with_period(env_id, 1.0 / _positive_finite(hz, "hz"), scale_reward=scale_reward,
+    return task_with_period(env_id, 1.0 / positive_finite(hz, "hz"), scale_reward=scale_reward,
                             **make_kwargs)
 
 
@@ -305,7 +304,7 @@ def task_with_period(env_id: str, period: float, *, scale_reward: bool = True, m
     time). without_dt: a task with no dt at all (a plant of one's own, stepping as the world does) is made as it is,
     rather than refused.
     """
-    dt = _positive_finite(period, "period")
+    dt = positive_finite(period, "period")
     try:
         native = gym.make(env_id, max_episode_steps=max_episode_steps, **make_kwargs)
     except gym.error.DependencyNotInstalled:
@@ -346,17 +345,11 @@ def realtime_task(env_id: str, hz: float, *, clock: Clock | None = None, scale_r
     return RealTime(task_at_rate(env_id, hz, scale_reward=scale_reward, **make_kwargs), clock=clock)
 
 
-def _positive_finite(value: float, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (0 < value < math.inf):
-        raise ConfigError(f"{name} must be a finite number above 0, got {value!r}")
-    return float(value)
-
-
 def _own_dt(env: gym.Env[Any, Any], remedy: str) -> float:
     dt = getattr(env.unwrapped, "dt", None)
     if dt is None:
         raise ConfigError(f"{_task_name(env)} has no dt (the step its dynamics integrate over): {remedy}")
-    return _positive_finite(dt, f"{_task_name(env)}'s dt")
+    return positive_finite(dt, f"{_task_name(env)}'s dt")
 
 
 def _task_name(env: gym.Env[Any, Any]) -> str:

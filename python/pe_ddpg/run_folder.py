@@ -19,7 +19,7 @@ from typing import IO, TYPE_CHECKING, Any
 from ._files import atomic_write
 from ._lock import release, try_lock
 from .checkpoint import Checkpoint, CheckpointError, CheckpointHeader, set_aside_after
-from .config import OUTPUT_SETTINGS, Config, ConfigError
+from .config import Config, ConfigError, settings
 
 if TYPE_CHECKING:
     from .agent import Agent
@@ -58,12 +58,9 @@ REALTIME_COLUMNS = ("period_median_ms", "period_p99_ms", "period_max_ms", "perio
 # evaluations.csv: one row per evaluation, after the episode that ended at total_steps.
 EVALUATION_COLUMNS = ("episode", "total_steps", "mean_return", "std_return", "min_return", "max_return")
 
-# Settings that may differ between a checkpoint and the run that resumes it:
-# they change how long the run goes on, what it writes, or where and how fast
-# it computes, not what it has computed up to the checkpoint.
-RESUMABLE_CHANGES = frozenset({"episodes", "steps", *OUTPUT_SETTINGS, "device", "actors", "ray_address",
-                               "weight_sync_every", "chunk_size", "ratio_tolerance", "learner_prefetch",
-                               "remote_timeout", "startup_timeout"})
+# Settings that may differ between a checkpoint and the run that resumes it (each setting says whether it may:
+# pe_ddpg.config.Setting.resumable).
+RESUMABLE_CHANGES = frozenset(name for name, info in settings().items() if info.resumable)
 
 
 EpisodeCallback = Callable[[dict[str, float]], "bool | None"]
