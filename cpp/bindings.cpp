@@ -582,7 +582,8 @@ const KindDocs kProportionalDocs{
     "the importance-sampling exponent, in ``[0, 1]``: the weights are ``(N P(i)) ** -beta`` divided by their "
     "largest value over the whole buffer, so each is at most 1; 0 gives weights of exactly 1.",
     "Each slot's priority becomes ``p = (|delta| + eps) ** alpha`` (with ``min_priority`` above 0, "
-    "``max(|delta| + eps, min_priority) ** alpha``), from the absolute value of its entry."};
+    "``max(|delta| + eps, min_priority) ** alpha``), from the absolute value of its entry; of duplicate slots, the "
+    "last entry wins."};
 
 const KindDocs kRankDocs{
     "Each draw picks transition i with probability ``P(i)`` in proportion to ``rank(i) ** -alpha``, rank 1 the "
@@ -591,7 +592,8 @@ const KindDocs kRankDocs{
     "the importance-sampling exponent, in ``[0, 1]``: the weights are ``(N P(i)) ** -beta`` divided by their "
     "largest value over the whole buffer, which is ``(rank(i) / N) ** (alpha * beta)``; 0 gives weights of "
     "exactly 1.",
-    "Each slot's key becomes ``|delta|``, the absolute value of its entry, and the slots are ranked again."};
+    "Each slot's key becomes ``|delta|``, the absolute value of its entry, and the slots are ranked again; of "
+    "duplicate slots, the last entry wins."};
 
 const KindDocs kUniformDocs{
     "Each draw picks a filled slot uniformly.",
@@ -664,7 +666,7 @@ py::class_<Buffer<Sampler>> bind_common(py::module_& m, const char* name, const 
       .def("update_priorities", &update_priorities<Sampler>, py::arg("indices"), py::arg("priorities"),
            py::arg("generations") = py::none(),
            (std::string("Set the priorities of sampled slots from their TD errors.\n\n") + docs.update +
-            " Of duplicate slots, the last entry wins. The GIL is released while the priorities are stored.\n\n"
+            "\n\n"
             "Args:\n"
             "    indices: the slots, a 1-D array of integers in ``[0, len(self))`` (a batch's ``indices``).\n"
             "    priorities: the signed TD errors, one real number per index, each finite.\n"
@@ -674,7 +676,8 @@ py::class_<Buffer<Sampler>> bind_common(py::module_& m, const char* name, const 
             "Raises:\n"
             "    TypeError: indices or generations that are not integers, or priorities that are not real "
             "numbers.\n"
-            "    ValueError: arrays of other shapes or lengths, or a NaN, infinite or too large priority.\n"
+            "    ValueError: arrays of other shapes or lengths, or a NaN or infinite priority (or, in a "
+            "proportional buffer, one whose priority could not be summed).\n"
             "    IndexError: an index outside the filled part of the buffer. A rejected call changes nothing.")
                .c_str())
       .def("__len__", [](const Self& self) { return self.core.size(); },
