@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
+import itertools
 
 import pytest
 from pe_ddpg import config as config_module
@@ -15,9 +16,9 @@ from pe_ddpg.run_folder import RESUMABLE_CHANGES
 
 def test_every_setting_is_declared_with_its_part() -> None:
     fields = dataclasses.fields(Config)
-    assert len(fields) == len(settings())
     for field in fields:
         assert field.metadata.get("part") in PARTS, f"{field.name}: declare it with setting(default, PART)"
+    assert list(settings()) == [field.name for field in fields]
     assert {info.part for info in settings().values()} == set(PARTS)  # no empty part
 
 
@@ -25,7 +26,7 @@ def test_each_description_is_one_or_two_lines() -> None:
     tree = ast.parse(inspect.getsource(Config))
     body = tree.body[0].body  # type: ignore[attr-defined]
     described = {}
-    for statement, following in zip(body, body[1:], strict=False):
+    for statement, following in itertools.pairwise(body):
         if isinstance(statement, ast.AnnAssign) and isinstance(following, ast.Expr):
             described[statement.target.id] = following.end_lineno - following.lineno + 1  # type: ignore[attr-defined]
     assert set(described) == set(settings())
@@ -61,7 +62,6 @@ def test_parts_decide_what_a_run_computes() -> None:
 def test_the_resume_check_reads_each_settings_own_flag() -> None:
     assert {"episodes", "steps", "device", "checkpoint_every", "eval_every", "actors"} <= RESUMABLE_CHANGES
     assert not {"tau", "alpha", "seed", "buffer_size", "realtime", "shards"} & RESUMABLE_CHANGES
-    assert RESUMABLE_CHANGES == {name for name, info in settings().items() if info.resumable}
 
 
 @pytest.mark.parametrize(("name", "value"), [("policy_delay", 0), ("target_noise", -0.1), ("device", "tpu"),

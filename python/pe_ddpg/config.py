@@ -227,15 +227,15 @@ class Config:
     2016); recorded in episodes.csv whatever the replay."""
 
     prioritization: Prioritization = setting("proportional", PRIORITIZATION)
-    """``proportional`` (Schaul et al., 2016; the thesis), ``rank`` (by the rank of |delta|), ``lap`` or ``pal``
+    """``proportional`` (Schaul et al., 2016; the thesis), ``rank`` (by the rank of ``|delta|``), ``lap`` or ``pal``
     (Fujimoto et al., 2020: LAP's priorities and Huber loss, or PAL's uniform sampling and loss); docs/learners.md."""
 
     alpha: float = setting(0.6, PRIORITIZATION, check=check_non_negative)
-    """Prioritization exponent, >= 0: P(i) in proportion to (|delta_i| + eps)^alpha; 0 is uniform. 0.6 is Schaul et
-    al.'s for proportional replay; ``pe-ddpg study`` sets each variant's published value."""
+    """Prioritization exponent, >= 0: ``P(i)`` in proportion to ``(|delta_i| + eps) ** alpha``; 0 is uniform. 0.6
+    is Schaul et al.'s for proportional replay; ``pe-ddpg study`` sets each variant's published value."""
 
     priority_eps: float = setting(1e-6, PRIORITIZATION, check=check_non_negative)
-    """Added to |delta| so that no transition's priority is zero, >= 0."""
+    """Added to ``|delta|`` so that no transition's priority is zero, >= 0."""
 
     weight_normalization: WeightNormalization = setting("buffer", PRIORITIZATION)
     """What scales the weights (N P(i))^-beta to at most 1: ``buffer``, their maximum over the whole buffer (Schaul
@@ -474,7 +474,7 @@ class Config:
 
 
 # Each setting's own rule (None: its type and choices say it all), read once from the fields.
-_RULES: dict[str, Rule | None] = {field.name: field.metadata["check"] for field in dataclasses.fields(Config)}
+_RULES: dict[str, Rule | None] = {field.name: field.metadata.get("check") for field in dataclasses.fields(Config)}
 
 
 @dataclass(frozen=True)
@@ -494,6 +494,9 @@ class Setting:
 def settings() -> dict[str, Setting]:
     """Every setting of :class:`Config`, in field order, with its part and its one- or two-line description."""
     docs = _field_docs(Config.__qualname__)
+    undeclared = [field.name for field in dataclasses.fields(Config) if "part" not in field.metadata]
+    if undeclared:
+        raise TypeError(f"Config: declare {', '.join(undeclared)} with setting(default, PART)")
     return {field.name: Setting(field.name, field.metadata["part"], field.default, docs[field.name],
                                 field.metadata["resumable"]) for field in dataclasses.fields(Config)}
 
