@@ -85,16 +85,19 @@ def setting(default: _T, part: Part, *, check: Rule | None = None, resumable: bo
 
 
 def check_positive(name: str, value: float) -> None:
+    """ConfigError unless ``value`` is a finite number above 0 (a count, a rate, a timeout)."""
     if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
         raise ConfigError(f"{name} must be positive, got {value!r}")
 
 
 def check_non_negative(name: str, value: float) -> None:
+    """ConfigError unless ``value`` is a finite number >= 0 (a scale, a decay, an exponent)."""
     if not (math.isfinite(value) and value >= 0.0):
         raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
 def check_unit_interval(name: str, value: float) -> None:
+    """ConfigError unless ``value`` is in [0, 1] (a discount, an exponent)."""
     if not 0.0 <= value <= 1.0:
         raise ConfigError(f"{name} must be in [0.0, 1.0], got {value!r}")
 
