@@ -231,8 +231,7 @@ class Config:
 
     prioritization: Prioritization = setting("proportional", PRIORITIZATION)
     """``proportional`` (Schaul et al., 2016; the thesis), ``rank`` (by the rank of ``|delta|``), ``lap`` or ``pal``
-    (Fujimoto et al., 2020: LAP's priorities and Huber loss, or PAL's uniform sampling and loss);
-    docs/guide/learners.md."""
+    (Fujimoto et al., 2020: LAP's priorities and Huber loss, PAL's uniform sampling): docs/guide/learners.md."""
 
     alpha: float = setting(0.6, PRIORITIZATION, check=check_non_negative)
     """Prioritization exponent, >= 0: ``P(i)`` in proportion to ``(|delta_i| + eps) ** alpha``; 0 is uniform. 0.6
