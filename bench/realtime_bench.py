@@ -101,7 +101,7 @@ def learner_beside(config: Any) -> Iterator[Any]:
     import torch
     from pe_ddpg.agent import Agent, torch_settings
     from pe_ddpg.buffers import make_buffer
-    from pe_ddpg.learner import BackgroundLearner
+    from pe_ddpg.loop_learner import BackgroundLearner
     from pe_ddpg.stats import BetaSchedule
 
     rng = np.random.default_rng(0)

@@ -11,6 +11,7 @@
 #include <utility>
 #include <vector>
 
+#include "memory_lock.hpp"
 #include "precise_wait.hpp"
 #include "replay_buffer.hpp"
 
@@ -555,6 +556,13 @@ PYBIND11_MODULE(_core, m) {
       py::arg("seconds"), py::arg("spin"),
       "Return after `seconds` (at once if not above 0): sleep until `spin` seconds before, then busy-wait; "
       "without the GIL. Returns how many seconds after that moment the wait ended.");
+
+  // For pe_ddpg.scheduling's real-time control thread: Python's os module has no mlockall.
+  m.def("lock_memory", &pe_ddpg::lock_memory,
+        "Lock every page of the process in RAM, now and as it maps more (mlockall with MCL_CURRENT | MCL_FUTURE). "
+        "Returns 0, or the errno that refused it (ENOSYS where the system has no mlockall).");
+  m.def("unlock_memory", &pe_ddpg::unlock_memory,
+        "Undo lock_memory (munlockall). Returns 0, or the errno that refused it.");
 
   py::class_<Batch>(m, "Batch")
       .def_readonly("obs", &Batch::obs)

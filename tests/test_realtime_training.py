@@ -23,7 +23,7 @@ import torch
 from pe_ddpg import ReplayBuffer, preset, train
 from pe_ddpg.agent import Agent
 from pe_ddpg.checkpoint import latest_checkpoint
-from pe_ddpg.learner import BackgroundLearner, LearnerError
+from pe_ddpg.loop_learner import BackgroundLearner, LearnerError
 from pe_ddpg.run_folder import EPISODE_COLUMNS, REALTIME_COLUMNS
 from pe_ddpg.stats import BetaSchedule
 from processes import child_process

@@ -130,3 +130,12 @@ def precise_wait(seconds: float, spin: float) -> float:
     Returns how many seconds after that moment the wait ended (for a moment already past, how long ago it was),
     on the engine's clock: the lateness the OS and the hypervisor caused, apart from the time a thread then takes
     to get the GIL back."""
+
+def lock_memory() -> int:
+    """Lock every page of the process in RAM, now and as it maps more (``mlockall(MCL_CURRENT | MCL_FUTURE)``).
+
+    Returns 0, or the errno that refused it (EPERM or ENOMEM without the privilege or the RLIMIT_MEMLOCK for it,
+    ENOSYS where the system has no mlockall)."""
+
+def unlock_memory() -> int:
+    """Undo :func:`lock_memory` (``munlockall``). Returns 0, or the errno that refused it."""

@@ -19,12 +19,13 @@ from .buffers import BufferFileError
 from .checkpoint import CheckpointError
 from .config import PRESETS, Algorithm, Config, ConfigError, Prioritization, preset
 from .run_folder import require_folder_path
+from .scheduling import SchedulingError
 from .study import StudyError
 
 __all__ = ["main"]
 
 # Errors that come from what the user asked for: reported in one line, without a traceback.
-USER_ERRORS = (ConfigError, CheckpointError, BufferFileError, FileNotFoundError, StudyError)
+USER_ERRORS = (ConfigError, CheckpointError, BufferFileError, FileNotFoundError, StudyError, SchedulingError)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -102,7 +103,8 @@ def config_from_options(options: argparse.Namespace) -> Config:
     changes: dict[str, Any] = {}
     for name, option in (("algo", "algo"), ("env_id", "env"), ("episodes", "episodes"), ("seed", "seed"),
                          ("actors", "actors"), ("shards", "shards"), ("ray_address", "ray_address"),
-                         ("ratio_tolerance", "ratio_tolerance"), ("realtime", "realtime")):
+                         ("ratio_tolerance", "ratio_tolerance"), ("realtime", "realtime"),
+                         ("rt_priority", "rt_priority")):
         if getattr(options, option, None) is not None:
             changes[name] = getattr(options, option)
     if getattr(options, "free_actors", False):
@@ -147,6 +149,9 @@ def _train(options: argparse.Namespace) -> int:
               f"p99 {timing['period_p99_ms']:.3f}, max {timing['period_max_ms']:.3f}; "
               f"{timing['late_per_1000']:.2f} late steps per 1000; learner {timing['updates_per_second']:.1f} "
               f"updates/s from its first ({config.realtime_learner})")
+        priority = int(timing["rt_priority"])
+        print(f"control loop's thread: {f'real-time priority {priority}' if priority else 'normal scheduling'}, "
+              f"memory {'locked' if timing['memory_locked'] else 'not locked'}")
     elif result.metrics:
         metrics = result.metrics
         print(f"learner: {metrics['updates']:.0f} updates, {metrics['samples_per_insert']:.1f} "
@@ -424,6 +429,9 @@ def _parser() -> argparse.ArgumentParser:
     plant.add_argument("--sequential", action="store_true",
                        help="with --realtime: Algorithm 1's updates inside the control loop instead, each step "
                             "waiting for its update (for comparison)")
+    plant.add_argument("--rt-priority", type=int, metavar="N",
+                       help="with --realtime: the control loop's thread under SCHED_FIFO at priority N (1-99; "
+                            "Linux), the learner at normal priority; refused where the process may not")
     train.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars (<out>/tensorboard)")
     train.add_argument("--quiet", action="store_true", help="no progress line")
     train.add_argument("--list-settings", action="store_true",

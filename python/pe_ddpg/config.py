@@ -40,7 +40,7 @@ PRIORITIZATION_SETTINGS = ("prioritization", "alpha", "priority_eps", "weight_no
 # Settings that only TD3's learner reads.
 TD3_SETTINGS = ("policy_delay", "target_noise", "target_noise_clip")
 # Settings that only a real-time run (realtime set) reads.
-REALTIME_SETTINGS = ("realtime_learner",)
+REALTIME_SETTINGS = ("realtime_learner", "rt_priority")
 # Settings that only a distributed run (actors set) reads.
 DISTRIBUTED_SETTINGS = ("shards", "ray_address", "weight_sync_every", "chunk_size", "samples_per_insert",
                         "ratio_tolerance", "learner_prefetch", "actor_noise_spread", "remote_timeout",
@@ -208,6 +208,13 @@ class Config:
     control loop keeps its period (Yuan & Mahmood, 2022); ``sequential``, Algorithm 1's updates inside the control
     loop, each step waiting for its update (for comparison)."""
 
+    rt_priority: int | None = None
+    """With realtime and the ``async`` learner: run the control loop's thread under SCHED_FIFO at this priority (1 to
+    99; Linux), its memory locked where the process may lock it, so that other processes on the machine cannot
+    delay its period; the learner's thread stays at normal priority and takes what the loop leaves. A process that
+    may not take the priority is refused before the run starts, never run at normal priority instead. None: the
+    scheduling the process already has (docs/realtime.md)."""
+
     device: Device = "cpu"
     """Where the learner's networks live and train: ``cpu``, or ``cuda`` (a CUDA build of torch and a GPU). Acting
     in the environment always runs on the CPU."""
@@ -312,14 +319,22 @@ class Config:
 
     def _check_realtime(self) -> None:
         if self.realtime is None:
-            if self.realtime_learner != Config.realtime_learner:
-                raise ConfigError("realtime_learner: only for a real-time run; set realtime (--realtime PERIOD) too")
+            for name in REALTIME_SETTINGS:
+                if getattr(self, name) != getattr(Config, name):
+                    raise ConfigError(f"{name}: only for a real-time run; set realtime (--realtime PERIOD) too")
             return
         if not (math.isfinite(self.realtime) and self.realtime > 0.0):
             raise ConfigError(f"realtime must be a finite number of seconds above 0, got {self.realtime!r}")
         if self.actors is not None:
             raise ConfigError("realtime does not apply with actors: a real-time run drives one plant, with its "
                               "learner beside it in this process; drop --actors or --realtime")
+        if self.rt_priority is not None:
+            if not 1 <= self.rt_priority <= 99:
+                raise ConfigError(f"rt_priority must be a SCHED_FIFO priority from 1 to 99, got {self.rt_priority}")
+            if self.realtime_learner != "async":
+                raise ConfigError("rt_priority runs the control loop at real-time priority beside a learner at "
+                                  "normal priority; with realtime_learner='sequential' the updates would run at "
+                                  "real-time priority too: drop one of them")
 
     def _check_distributed(self) -> None:
         for name in ("shards", "weight_sync_every", "chunk_size", "remote_timeout", "startup_timeout"):

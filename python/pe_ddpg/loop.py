@@ -9,8 +9,9 @@ change what each environment step stores (pe_ddpg.nstep).
 A real-time run (``realtime``) drives the task as a plant that steps at its
 period whether or not the agent has decided (pe_ddpg.realtime), and its
 updates are made by a learner thread beside the control loop rather than
-between its steps (pe_ddpg.learner); the loop is the same, the learner that
-it hands each step to differs.
+between its steps (pe_ddpg.loop_learner), its thread scheduled and its
+garbage collected as pe_ddpg.scheduling says; the loop is the same, the
+learner that it hands each step to differs.
 """
 
 from __future__ import annotations
@@ -29,12 +30,13 @@ from .checkpoint import read_checkpoint, read_newest_intact, write_checkpoint
 from .config import Config
 from .envs import episode_step_limit, flat_sizes, make_env
 from .evaluate import PeriodicEvaluation
-from .learner import make_learner, realtime_metrics, realtime_record
+from .loop_learner import make_learner
 from .noise import ExplorationNoise
 from .nstep import NStepReturns
 from .progress import RunProgress, progress_style
-from .realtime import RealTime
+from .realtime import RealTime, realtime_metrics, realtime_record
 from .run_folder import EpisodeCallback, RunFolder, TrainResult, default_run_path, require_resumable
+from .scheduling import ControlThread
 from .stats import BetaSchedule, episode_record
 
 __all__ = ["train_in_process"]
@@ -76,6 +78,7 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
             episodes_done, total_steps = checkpoint.episodes_done, checkpoint.total_steps
         if config.realtime is not None:
             env = RealTime(env, config.realtime)
+        control = ControlThread.for_run(config)  # refuses a real-time priority the process may not take
         # On resume, episodes after the checkpoint (or all, without one) are done again.
         run = RunFolder.create(path, config, resume=resume, episodes_done=episodes_done)
         try:
@@ -105,7 +108,7 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
 
     learner = make_learner(config, agent, buffer, beta_at)
     try:
-        with learner.running():
+        with learner.running(), control.running():  # the learner's thread starts first, at normal priority
             while episodes_done < stop_at and not steps_spent():
                 started = time.perf_counter()
                 episode_return, episode_steps = 0.0, 0
@@ -133,9 +136,11 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
                 episodes_done += 1
                 seconds = time.perf_counter() - started
                 stats = learner.take_stats()
+                control.between_episodes()
                 record = episode_record(episodes_done, episode_return, episode_steps, total_steps, seconds, stats)
                 if isinstance(env, RealTime):
-                    record.update(realtime_record(env.timing.summary(since=steps_before), stats.updates / seconds))
+                    record.update(realtime_record(env.timing.summary(since=steps_before), stats.updates / seconds,
+                                                  control.scheduling))
                 run.append_episode(record)
                 display.show(record, run.returns)
                 if on_episode is not None and on_episode(record) is False:
@@ -159,5 +164,5 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
         if evaluation is not None:
             evaluation.close()
         run.close()
-    metrics = realtime_metrics(env.timing.summary(), learner) if isinstance(env, RealTime) else {}
+    metrics = realtime_metrics(env.timing.summary(), learner, control.scheduling) if isinstance(env, RealTime) else {}
     return TrainResult(run_dir=run.path, config=config, agent=agent, episodes=run.read_episodes(), metrics=metrics)

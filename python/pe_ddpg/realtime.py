@@ -36,9 +36,10 @@ from gymnasium.wrappers import TransformReward
 
 from ._core import precise_wait
 from .config import ConfigError
+from .scheduling import Scheduling
 
-__all__ = ["PROBE_STEPS", "Clock", "ManualClock", "RealTime", "Timing", "TimingSummary", "WallClock",
-           "realtime_task", "task_at_rate", "task_with_period"]
+__all__ = ["PROBE_STEPS", "Clock", "ManualClock", "RealTime", "Timing", "TimingSummary", "UpdateCount", "WallClock",
+           "realtime_metrics", "realtime_record", "realtime_task", "task_at_rate", "task_with_period"]
 
 ObsType = TypeVar("ObsType")
 ActType = TypeVar("ActType")
@@ -189,6 +190,39 @@ class Timing:
             period_quantiles = [math.nan] * 3
         return TimingSummary(self.period, int(late.size), median, p99, worst,
                              int(np.count_nonzero(late)), int(late.sum()), *period_quantiles)
+
+
+class UpdateCount(Protocol):
+    """What the run's summary reads of a learner: its updates, and when the first was made."""
+
+    @property
+    def updates(self) -> int:
+        """Updates made in this run."""
+        ...
+
+    @property
+    def first_update_at(self) -> float | None:
+        """time.perf_counter() at the first update of this run (None before it)."""
+        ...
+
+
+def realtime_record(timing: TimingSummary, updates_per_second: float,
+                    scheduling: Scheduling) -> dict[str, float]:
+    """The real-time columns of an episode's row (pe_ddpg.run_folder.REALTIME_COLUMNS): its steps' timing, the
+    learner's rate, and the scheduling the control loop ran the episode under."""
+    return {"period_median_ms": 1e3 * timing.median_period, "period_p99_ms": 1e3 * timing.p99_period,
+            "period_max_ms": 1e3 * timing.max_period, "period_error_p99_ms": 1e3 * timing.p99_error,
+            "late_per_1000": timing.late_per_1000, "updates_per_second": updates_per_second,
+            **scheduling.columns()}
+
+
+def realtime_metrics(timing: TimingSummary, learner: UpdateCount, scheduling: Scheduling) -> dict[str, float]:
+    """The whole run's timing, for its end summary (TrainResult.metrics); the learner's updates per second from its
+    first update on (NaN without one)."""
+    learning = None if learner.first_update_at is None else time.perf_counter() - learner.first_update_at
+    rate = learner.updates / learning if learning else math.nan
+    return {**realtime_record(timing, rate, scheduling), "period_ms": 1e3 * timing.period,
+            "updates": learner.updates, "late_steps": timing.late_steps}
 
 
 class RealTime(gym.Wrapper[ObsType, ActType, ObsType, ActType]):

@@ -52,9 +52,10 @@ EPISODE_COLUMNS = ("episode", "return", "steps", "total_steps", "wall_seconds", 
 DISTRIBUTED_COLUMNS = ("actor", "updates", "samples_per_insert")
 # A real-time run adds these: its achieved control period (median, p99 and max, in milliseconds), the p99 of
 # |achieved - target| (what the period's bar is on), late steps per 1,000 and the learner's updates per second,
-# each over the episode.
+# each over the episode; then the scheduling the control loop's thread ran it under, as the kernel reported it: its
+# real-time priority (0: normal scheduling) and whether the memory was locked (1) or not (0).
 REALTIME_COLUMNS = ("period_median_ms", "period_p99_ms", "period_max_ms", "period_error_p99_ms", "late_per_1000",
-                    "updates_per_second")
+                    "updates_per_second", "rt_priority", "memory_locked")
 # evaluations.csv: one row per evaluation, after the episode that ended at total_steps.
 EVALUATION_COLUMNS = ("episode", "total_steps", "mean_return", "std_return", "min_return", "max_return")
 
@@ -63,7 +64,7 @@ EVALUATION_COLUMNS = ("episode", "total_steps", "mean_return", "std_return", "mi
 # it computes, not what it has computed up to the checkpoint.
 RESUMABLE_CHANGES = frozenset({"episodes", "steps", *OUTPUT_SETTINGS, "device", "actors", "ray_address",
                                "weight_sync_every", "chunk_size", "ratio_tolerance", "learner_prefetch",
-                               "remote_timeout", "startup_timeout"})
+                               "remote_timeout", "startup_timeout", "rt_priority"})
 
 
 EpisodeCallback = Callable[[dict[str, float]], "bool | None"]

@@ -20,7 +20,6 @@ the lock at once. If the learner holds it, the loop acts with the previous weigh
 
 from __future__ import annotations
 
-import math
 import sys
 import threading
 import time
@@ -34,11 +33,10 @@ from .agent import Agent
 from .buffers import AnyBuffer as Buffer
 from .config import Config
 from .networks import Actor
-from .realtime import TimingSummary
 from .stats import BetaSchedule, UpdateStats
 
-__all__ = ["BackgroundLearner", "InlineLearner", "Learner", "LearnerError", "make_learner", "realtime_metrics",
-           "realtime_record", "short_switch_interval"]
+__all__ = ["BackgroundLearner", "InlineLearner", "LearnerError", "LoopLearner", "make_learner",
+           "short_switch_interval"]
 
 SWITCH_INTERVAL = 2e-4
 """Seconds a thread may hold the GIL while another waits for it, during an asynchronous run (Python's default is
@@ -229,29 +227,14 @@ def short_switch_interval(seconds: float = SWITCH_INTERVAL) -> Iterator[None]:
         sys.setswitchinterval(before)
 
 
-Learner = InlineLearner | BackgroundLearner
+LoopLearner = InlineLearner | BackgroundLearner
+"""The learner of the single-process loop (pe_ddpg.distributed.learner.Learner is the distributed run's)."""
 
 
-def make_learner(config: Config, agent: Agent, buffer: Buffer, beta_at: BetaSchedule) -> Learner:
+def make_learner(config: Config, agent: Agent, buffer: Buffer, beta_at: BetaSchedule) -> LoopLearner:
     """The background learner for an asynchronous real-time run, Algorithm 1's inline one for every other."""
     if config.realtime is not None and config.realtime_learner == "async":
         return BackgroundLearner(agent, buffer, beta_at, batch_size=config.batch_size,
                                  learning_starts=config.learning_starts)
     return InlineLearner(agent, buffer, beta_at, batch_size=config.batch_size,
                          learning_starts=config.learning_starts, replay_period=config.replay_period)
-
-
-def realtime_record(timing: TimingSummary, updates_per_second: float) -> dict[str, float]:
-    """The real-time columns of an episode's row (REALTIME_COLUMNS), from its steps' timing."""
-    return {"period_median_ms": 1e3 * timing.median_period, "period_p99_ms": 1e3 * timing.p99_period,
-            "period_max_ms": 1e3 * timing.max_period, "period_error_p99_ms": 1e3 * timing.p99_error,
-            "late_per_1000": timing.late_per_1000, "updates_per_second": updates_per_second}
-
-
-def realtime_metrics(timing: TimingSummary, learner: Learner) -> dict[str, float]:
-    """The whole run's timing, for its end summary (TrainResult.metrics); the learner's updates per second from its
-    first update on (NaN without one)."""
-    learning = None if learner.first_update_at is None else time.perf_counter() - learner.first_update_at
-    rate = learner.updates / learning if learning else math.nan
-    return {**realtime_record(timing, rate), "period_ms": 1e3 * timing.period, "updates": learner.updates,
-            "late_steps": timing.late_steps}
