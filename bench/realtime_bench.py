@@ -1,7 +1,7 @@
 """Real-time control (issue 24): does the control loop keep its period while the learner runs beside it, and what
 does that buy against Algorithm 1's sequential updates on a plant that does not wait?
 
-Three parts, each run one at a time on an otherwise idle machine (they measure wall-clock timing):
+Five parts, each run one at a time (they measure wall-clock timing), the first three on an otherwise idle machine:
 
 1. ``bars``: 100 Hz Pendulum-v1 (``--realtime 0.01``), default preset (400-300 networks, batch 256). Rounds
    alternate the learner alone (the background learner on a buffer of 10,000 transitions, no control loop, for
@@ -18,8 +18,21 @@ Three parts, each run one at a time on an otherwise idle machine (they measure w
    plant time for every run (``--plant-seconds``; an episode is 10 s at any rate): return against plant time,
    the achieved period and the late steps. Each run is a run folder under OUT/compare/; finished runs are kept,
    an unfinished one is done again from its start (timing is not resumable), so the part can stop and go on.
+4. ``shared``: the bars' runs on a machine that also runs one busy process (the documented load: a Python busy loop,
+   ``BUSY_LOOP``, at normal priority, for the whole part). Rounds rotate five cases: the learner alone, at normal
+   and at real-time priority; the real-time run at normal priority; the same run with its control loop at
+   real-time priority (``--rt-priority 20``, SCHED_FIFO); and with its learner at real-time priority too
+   (``--rt-learner-priority 10``). Per case: the host's steal and /proc/loadavg before and after (the machine is
+   shared with other work). Bars, with real-time priority: p99 <= 1 ms, <= 1 late step per 1,000, the largest
+   period error under 10 ms, updates/s >= 0.8x the same learner alone under the same load (medians over rounds).
+5. ``spikes``: where a single long period comes from. Real-time runs at real-time priority beside the busy process,
+   rotated: the garbage collector as Python runs it (automatic, in whichever thread allocates), pe_ddpg's (frozen
+   at the start, collected between episodes), and pe_ddpg's with the learner at real-time priority too. Every
+   step is timed with the suspects beside it: each garbage collection (its generation and span), each update of
+   the learner (the first one's allocations included), each checkpoint, the control thread's page faults in the
+   step, and the step's lateness split into the wait's (the OS's) and the wait for the GIL after it.
 
-    python bench/realtime_bench.py [--parts bars,jitter,compare] [--quick] [--out bench/results]
+    python bench/realtime_bench.py [--parts bars,jitter,compare,shared,spikes] [--quick] [--out bench/results]
 
 Each part writes realtime_<part>.json; the summary, realtime.md (and realtime_compare.png), is rebuilt from every
 JSON present. Returns are Pendulum's cost per 1/20 s scaled to the rate (pe_ddpg.realtime.task_at_rate), so they
@@ -46,7 +59,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # this folder's modules, however it is loaded
 from machine import describe, host_steal
 
-PARTS = ("bars", "jitter", "compare")
+PARTS = ("bars", "jitter", "compare", "shared", "spikes")
+BUSY_LOOP = "while True: pass"
+"""The shared part's load: one process that keeps one core busy in Python at normal priority."""
+RT_PRIORITY = 20
+RT_LEARNER_PRIORITY = 10
+LOOPS = ("normal", "real-time", "real-time, learner too")
+"""The shared part's control loops: at normal priority; at SCHED_FIFO RT_PRIORITY with the learner at normal
+priority (--rt-priority alone); and with the learner at SCHED_FIFO RT_LEARNER_PRIORITY too."""
 RATES = (20, 100)
 BATCHES = (64, 256, 1024)
 MODES = ("sequential", "async")
@@ -63,6 +83,7 @@ def main() -> None:
     parser.add_argument("--jitter-seconds", type=float, default=20.0,
                         help="jitter: seconds of plant time per case (alone, beside the learner) and round")
     parser.add_argument("--plant-seconds", type=float, default=150.0, help="compare: plant time per run")
+    parser.add_argument("--spike-episodes", type=int, default=3, help="spikes: episodes per run")
     parser.add_argument("--seeds", type=int, default=5, help="compare: seeds 0 .. N-1")
     parser.add_argument("--rates", default=",".join(map(str, RATES)), help="compare: control rates in Hz")
     parser.add_argument("--batches", default=",".join(map(str, BATCHES)), help="compare: minibatch sizes")
@@ -75,8 +96,9 @@ def main() -> None:
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
     for part in parts:
-        result = (measure_bars(options) if part == "bars" else measure_jitter(options) if part == "jitter"
-                  else measure_compare(options, out / "compare"))
+        measure = {"bars": measure_bars, "jitter": measure_jitter, "shared": measure_shared,
+                   "spikes": measure_spikes}.get(part)
+        result = measure(options) if measure is not None else measure_compare(options, out / "compare")
         (out / f"realtime_{part}.json").write_text(json.dumps(result, indent=1) + "\n")
     summary = summarize(out)
     (out / "realtime.md").write_text(summary)
@@ -97,7 +119,7 @@ def plant_config(hz: float, episodes: int, quick: bool, **changes: Any) -> Any:
 @contextmanager
 def learner_beside(config: Any) -> Iterator[Any]:
     """The background learner running on a buffer of 10,000 random transitions, past its first updates' warm-up
-    (as a run's first episode is), with the run's torch settings, for the block."""
+    (as a run's first episode is), with the run's torch settings and its learner's priority, for the block."""
     import torch
     from pe_ddpg.agent import Agent, torch_settings
     from pe_ddpg.buffers import make_buffer
@@ -114,7 +136,8 @@ def learner_beside(config: Any) -> Iterator[Any]:
         torch.manual_seed(0)
         agent = Agent.from_config(config, 3, 1)
         learner = BackgroundLearner(agent, buffer, BetaSchedule(config.beta_start, 100_000),
-                                    batch_size=config.batch_size, learning_starts=1)
+                                    batch_size=config.batch_size, learning_starts=1,
+                                    rt_priority=config.rt_learner_priority)
         with learner.running():
             learner.step_taken(count)
             time.sleep(1.0)
@@ -142,6 +165,8 @@ def realtime_run(config: Any, folder: Path) -> dict[str, Any]:
     updates = sum(float(row["updates_per_second"]) * float(row["wall_seconds"]) for row in later)
     return {"p99_error_ms": result.metrics["period_error_p99_ms"], "late_per_1000": result.metrics["late_per_1000"],
             "period_median_ms": result.metrics["period_median_ms"], "period_max_ms": result.metrics["period_max_ms"],
+            "max_error_ms": result.metrics["period_error_max_ms"], "rt_priority": result.metrics["rt_priority"],
+            "memory_locked": result.metrics["memory_locked"],
             "updates_per_second": updates / sum(float(row["wall_seconds"]) for row in later),
             **({"host_steal_percent": steal[0]} if steal else {})}
 
@@ -176,10 +201,10 @@ class LatenessClock:
     ended in the engine and how late Python had the thread back: the first is the OS's and the hypervisor's
     doing (a sleep that woke past its moment, a busy-wait that lost its core), the rest is the wait for the GIL."""
 
-    def __init__(self) -> None:
+    def __init__(self, spin: float | None = None) -> None:
         from pe_ddpg.realtime import WallClock
 
-        self.spin = WallClock().spin
+        self.spin = WallClock().spin if spin is None else spin
         self.in_engine: list[float] = []
         self.back_in_python: list[float] = []
 
@@ -234,6 +259,238 @@ def measure_jitter(options: argparse.Namespace) -> dict[str, Any]:
             print(f"jitter round {index}: {rounds[-1]}", file=sys.stderr)
     return {"machine": describe(), "seconds": seconds, "rounds": rounds,
             "command": "python bench/realtime_bench.py --parts jitter" + (" --quick" if options.quick else "")}
+
+
+# ---------------------------------------------------------------- 4. beside a busy process
+
+@contextmanager
+def busy_process() -> Iterator[None]:
+    """The shared part's load (BUSY_LOOP) running for the block, ended after it."""
+    import subprocess
+
+    busy = subprocess.Popen([sys.executable, "-c", BUSY_LOOP], stdin=subprocess.DEVNULL)
+    try:
+        time.sleep(0.5)
+        yield
+    finally:
+        busy.kill()
+        busy.wait()
+
+
+def load_average() -> list[float]:
+    """The 1-, 5- and 15-minute load averages (/proc/loadavg; empty where there is none)."""
+    try:
+        return [float(value) for value in Path("/proc/loadavg").read_text().split()[:3]]
+    except (OSError, ValueError):
+        return []
+
+
+def with_load(case: Any) -> dict[str, Any]:
+    """``case()``'s result with the host's steal over it and the load averages before and after."""
+    before = load_average()
+    with host_steal() as steal:
+        result = case()
+    measured = result if isinstance(result, dict) else {"updates_per_second": result}
+    return {**measured, "loadavg_before": before, "loadavg_after": load_average(),
+            **({"host_steal_percent": steal[0]} if steal else {})}
+
+
+def measure_shared(options: argparse.Namespace) -> dict[str, Any]:
+    import tempfile
+
+    config = plant_config(100, 2 if options.quick else options.bar_episodes, options.quick)
+    loops = dict(zip(LOOPS, (config, config.replace(rt_priority=RT_PRIORITY),
+                             config.replace(rt_priority=RT_PRIORITY, rt_learner_priority=RT_LEARNER_PRIORITY)),
+                     strict=True))
+    alone_seconds = 2.0 if options.quick else options.alone_seconds
+    rounds: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix="pe_ddpg-realtime-shared-") as scratch, busy_process():
+        cases = [("alone", lambda: learner_alone(config, alone_seconds)),
+                 ("alone, real-time", lambda: learner_alone(loops[LOOPS[2]], alone_seconds))]
+        cases += [(name, lambda loop=loop: realtime_run(loop, Path(scratch) / "run")) for name, loop in loops.items()]
+        for index in range(1 if options.quick else options.rounds):
+            # Rotated: no case always runs first, on a machine that has just been idle or busy.
+            measured = {}
+            for name, case in cases[index % len(cases):] + cases[:index % len(cases)]:
+                measured[name] = with_load(case)
+                print(f"shared round {index}: {name} {measured[name]}", file=sys.stderr)
+            # Each learner against itself alone at the same priority.
+            for name in LOOPS:
+                alone = measured["alone, real-time" if name == LOOPS[2] else "alone"]["updates_per_second"]
+                measured[name]["updates_ratio"] = measured[name]["updates_per_second"] / alone
+            rounds.append({"round": index, **measured})
+    medians = {name: {key: statistics.median(round_[name][key] for round_ in rounds)
+                      for key in ("p99_error_ms", "late_per_1000", "max_error_ms", "updates_ratio",
+                                  "updates_per_second")}
+               for name in LOOPS}
+    for name in ("alone", "alone, real-time"):
+        medians[name] = {"updates_per_second": statistics.median(r[name]["updates_per_second"] for r in rounds)}
+    return {"machine": describe(), "episodes": config.episodes, "load": f"python -c {BUSY_LOOP!r}",
+            "rt_priority": RT_PRIORITY, "rt_learner_priority": RT_LEARNER_PRIORITY, "rounds": rounds,
+            "median": medians,
+            "command": "python bench/realtime_bench.py --parts shared" + (" --quick" if options.quick else "")}
+
+
+# ---------------------------------------------------------------- 5. the spikes
+
+class StepClock(LatenessClock):
+    """LatenessClock, keeping also for every wait when it was asked for and when it returned, and the page faults
+    the calling thread took since the wait before (RUSAGE_THREAD)."""
+
+    def __init__(self, spin: float) -> None:
+        super().__init__(spin)
+        self.called: list[float] = []
+        self.returned: list[float] = []
+        self.faults: list[int] = []
+        self._faults = self._thread_faults()
+
+    @staticmethod
+    def _thread_faults() -> int:
+        import resource
+
+        usage = resource.getrusage(resource.RUSAGE_THREAD)
+        return int(usage.ru_minflt + usage.ru_majflt)
+
+    def sleep_until(self, deadline: float) -> None:
+        self.called.append(time.perf_counter())
+        super().sleep_until(deadline)
+        self.returned.append(time.perf_counter())
+        faults = self._thread_faults()
+        self.faults.append(faults - self._faults)
+        self._faults = faults
+
+
+@contextmanager
+def suspects_recorded(collector_ours: bool) -> Iterator[dict[str, Any]]:
+    """For the block: every real-time plant's clock a StepClock, and the spans of every garbage collection, update
+    and checkpoint; ``collector_ours`` False puts back Python's own collection (automatic, never frozen)."""
+    import contextlib
+    import gc
+    from unittest import mock
+
+    import pe_ddpg.agent
+    import pe_ddpg.checkpoint
+    import pe_ddpg.realtime
+    import pe_ddpg.scheduling
+
+    record: dict[str, Any] = {"clocks": [], "collections": [], "updates": [], "checkpoints": [], "resets": []}
+    started: dict[str, float] = {}
+
+    def on_collection(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            started["gc"] = time.perf_counter()
+        else:
+            record["collections"].append((started.pop("gc", math.nan), time.perf_counter(), info["generation"]))
+
+    spin = pe_ddpg.realtime.WallClock().spin
+
+    def clock() -> StepClock:
+        made = StepClock(spin)
+        record["clocks"].append(made)
+        return made
+
+    def timed(original: Any, key: str) -> Any:
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            begin = time.perf_counter()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                record[key].append((begin, time.perf_counter()))
+        return wrapper
+
+    write = pe_ddpg.checkpoint.write_checkpoint
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(mock.patch.object(pe_ddpg.realtime, "WallClock", clock))
+        stack.enter_context(mock.patch.object(pe_ddpg.agent.Agent, "update",
+                                              timed(pe_ddpg.agent.Agent.update, "updates")))
+        stack.enter_context(mock.patch.object(pe_ddpg.realtime.RealTime, "reset",
+                                              timed(pe_ddpg.realtime.RealTime.reset, "resets")))
+        # Wherever the loop took write_checkpoint from.
+        for module in [module for name, module in sys.modules.items() if name.startswith("pe_ddpg")]:
+            if getattr(module, "write_checkpoint", None) is write:
+                stack.enter_context(mock.patch.object(module, "write_checkpoint", timed(write, "checkpoints")))
+        if not collector_ours:
+            stack.enter_context(mock.patch.object(pe_ddpg.scheduling, "_collector_between_episodes",
+                                                  contextlib.nullcontext))
+            stack.enter_context(mock.patch.object(pe_ddpg.scheduling.ControlThread, "between_episodes",
+                                                  return_value=None))
+        gc.callbacks.append(on_collection)
+        try:
+            yield record
+        finally:
+            gc.callbacks.remove(on_collection)
+
+
+SPIKE_MS = 2.0
+"""A step whose period error is above this is a spike: twice the p99 bar."""
+
+
+def spikes_of(record: dict[str, Any], period: float) -> dict[str, Any]:
+    """The steps whose achieved period erred by more than SPIKE_MS, each with the suspects that overlap it."""
+    clock: StepClock = record["clocks"][-1]
+    returned = clock.returned
+    resets = [begin for begin, _ in record["resets"]]
+    # A step's achieved period runs from the wait before it to its own, within one episode (an episode's first
+    # action is applied at once, without a wait, so a reset between two waits marks the boundary).
+    steps = [index for index in range(1, len(returned))
+             if not any(returned[index - 1] < reset < returned[index] for reset in resets)]
+    in_cycle = [span for span in record["collections"]
+                if any(span[0] < returned[index] and span[1] > returned[index - 1] for index in steps)]
+    found = []
+    for index in steps:
+        begin, end = returned[index - 1], returned[index]
+        error_ms = 1e3 * abs(end - begin - period)
+        if error_ms <= SPIKE_MS:
+            continue
+
+        def overlapping(spans: list[tuple[float, ...]], begin: float = begin, end: float = end) -> list[list[float]]:
+            return [[round(1e3 * (span[1] - span[0]), 2), *span[2:]] for span in spans
+                    if span[0] < end and span[1] > begin]
+
+        found.append({"step": index, "error_ms": round(error_ms, 2),
+                      "late_in_the_wait_ms": round(1e3 * clock.in_engine[index], 3),
+                      "gil_after_the_wait_ms": round(1e3 * (clock.back_in_python[index] - clock.in_engine[index]), 3),
+                      "loop_between_waits_ms": round(1e3 * (clock.called[index] - begin), 3),
+                      "page_faults": clock.faults[index],
+                      "collections_ms_generation": overlapping(record["collections"]),
+                      "first_update": bool(record["updates"]) and begin < record["updates"][0][1]
+                      and record["updates"][0][0] < end,
+                      "updates_over_5ms": [d for d in overlapping(record["updates"]) if d[0] > 5.0],
+                      "checkpoints_ms": overlapping(record["checkpoints"])})
+    durations = [1e3 * (end - begin) for begin, end in record["updates"]]
+    return {"steps": len(steps), "spikes": found,
+            "full_collections_in_cycle_ms": [round(1e3 * (end - begin), 2) for begin, end, generation in in_cycle
+                                             if generation == 2],
+            "collections_in_cycle": len(in_cycle),
+            "collections_between_episodes_ms": [round(1e3 * (end - begin), 2)
+                                                 for begin, end, _ in record["collections"]
+                                                 if (begin, end, _) not in in_cycle and begin > returned[0]],
+            "first_update_ms": round(durations[0], 2) if durations else None,
+            "update_p99_ms": round(float(np.quantile(durations, 0.99)), 3) if durations else None,
+            "page_faults_p99": float(np.quantile(clock.faults, 0.99)) if clock.faults else None,
+            "checkpoints_ms": [round(1e3 * (end - begin), 1) for begin, end in record["checkpoints"]]}
+
+
+def measure_spikes(options: argparse.Namespace) -> dict[str, Any]:
+    import tempfile
+
+    config = plant_config(100, 2 if options.quick else options.spike_episodes, options.quick,
+                          rt_priority=RT_PRIORITY)
+    rounds: list[dict[str, Any]] = []
+    cases = [("collector as Python's", False, config), ("collector between episodes", True, config),
+             ("collector between episodes, learner at real-time priority", True,
+              config.replace(rt_learner_priority=RT_LEARNER_PRIORITY))]
+    with tempfile.TemporaryDirectory(prefix="pe_ddpg-realtime-spikes-") as scratch, busy_process():
+        for index in range(1 if options.quick else options.rounds):
+            for name, ours, case in cases[index % 3:] + cases[:index % 3]:
+                with suspects_recorded(ours) as record:
+                    run = with_load(lambda case=case: realtime_run(case, Path(scratch) / "run"))
+                rounds.append({"round": index, "case": name, **run, **spikes_of(record, config.realtime)})
+                print(f"spikes round {index}: {name} {rounds[-1]}", file=sys.stderr)
+    return {"machine": describe(), "episodes": config.episodes, "load": f"python -c {BUSY_LOOP!r}",
+            "rt_priority": RT_PRIORITY, "rt_learner_priority": RT_LEARNER_PRIORITY, "spike_ms": SPIKE_MS,
+            "rounds": rounds,
+            "command": "python bench/realtime_bench.py --parts spikes" + (" --quick" if options.quick else "")}
 
 
 # ---------------------------------------------------------------- 3. the comparison
@@ -297,8 +554,6 @@ def summarize(out: Path) -> str:
                   # which the medians of either column need not give (the machine's pace drifts between rounds).
                   ("learner updates/s, beside the loop / alone (the rounds' ratios)",
                    f"{median['updates_ratio']:.2f}x", ">= 0.9x", median["updates_ratio"] >= 0.9)]
-        rows = "\n".join(f"| {name} | {value} | {bar} | {'met' if met else 'NOT met'} |"
-                         for name, value, bar, met in checks)
         per_round = "\n".join(
             f"| {index} | {r['p99_error_ms']:.3f} | {r['late_per_1000']:.2f} | {r['period_median_ms']:.4f} | "
             f"{r['period_max_ms']:.2f} | {r['updates_per_second']:.1f} | {r['alone_updates_per_second']:.1f} | "
@@ -309,7 +564,7 @@ def summarize(out: Path) -> str:
         sections.append(
             f"## 1. The bars: 100 Hz Pendulum-v1, default preset, asynchronous learner ({bars['machine']}; "
             f"medians of {len(bars['rounds'])} rounds of {bars['episodes']} episodes; `{bars['command']}`)\n\n"
-            "| measure | median | bar | |\n| --- | ---: | --- | --- |\n" + rows
+            + bar_table(checks)
             + "\n\n| round | p99 error (ms) | late / 1000 | median period (ms) | max period (ms) | updates/s | "
               "alone updates/s | ratio |" + (" host steal (%) |" if stealing else "") + "\n"
             + "| ---: " * (9 if stealing else 8) + "|\n" + per_round
@@ -322,7 +577,17 @@ def summarize(out: Path) -> str:
         sections.append(compare_section(compare))
         figure(compare, out / "realtime_compare.png")
         sections.append("![return against plant time](realtime_compare.png)")
+    if "shared" in found:
+        sections.append(shared_section(found["shared"]))
+    if "spikes" in found:
+        sections.append(spikes_section(found["spikes"]))
     return "\n\n".join(sections) + "\n"
+
+
+def bar_table(checks: list[tuple[str, str, str, bool]]) -> str:
+    """Each measure with its median, its bar and whether it was met."""
+    return "| measure | median | bar | |\n| --- | ---: | --- | --- |\n" + "\n".join(
+        f"| {name} | {value} | {bar} | {'met' if met else 'NOT met'} |" for name, value, bar, met in checks)
 
 
 def jitter_section(jitter: dict[str, Any]) -> str:
@@ -338,6 +603,88 @@ def jitter_section(jitter: dict[str, Any]) -> str:
             "core) and the time Python then took to have the thread back (the wait for the GIL).\n\n"
             "| round | case | host steal (%) | p99 error (ms) | p99 late in the wait (ms) | p99 getting the GIL "
             "back (ms) | late / 1000 | steps |\n" + "| ---: " * 8 + "|\n" + rows)
+
+
+def shared_section(shared: dict[str, Any]) -> str:
+    median = shared["median"]
+
+    def checks(m: dict[str, float]) -> list[tuple[str, str, str, bool]]:
+        return [("p99 of |achieved period - 10 ms|", f"{m['p99_error_ms']:.3f} ms", "<= 1 ms",
+                 m["p99_error_ms"] <= 1.0),
+                ("late steps per 1,000", f"{m['late_per_1000']:.2f}", "<= 1", m["late_per_1000"] <= 1.0),
+                ("largest |achieved period - 10 ms|", f"{m['max_error_ms']:.2f} ms", "< 10 ms",
+                 m["max_error_ms"] < 10.0),
+                ("learner updates/s, beside the loop / alone under the same load (the rounds' ratios)",
+                 f"{m['updates_ratio']:.2f}x", ">= 0.8x", m["updates_ratio"] >= 0.8)]
+
+    def load(case: dict[str, Any]) -> str:
+        return "/".join(f"{value:.1f}" for value in case["loadavg_before"][:1] + case["loadavg_after"][:1])
+
+    rows = []
+    for r in shared["rounds"]:
+        for name in ("alone", "alone, real-time"):
+            rows.append(f"| {r['round']} | learner {name} | | | | {r[name]['updates_per_second']:.1f} | | "
+                        f"{r[name].get('host_steal_percent', math.nan):.2f} | {load(r[name])} |")
+        for name in LOOPS:
+            c = r[name]
+            rows.append(f"| {r['round']} | {name} | {c['p99_error_ms']:.3f} | {c['late_per_1000']:.2f} | "
+                        f"{c['max_error_ms']:.2f} | {c['updates_per_second']:.1f} | {c['updates_ratio']:.2f}x | "
+                        f"{c.get('host_steal_percent', math.nan):.2f} | {load(c)} |")
+    medians = "\n".join(
+        f"| {name} | {median[name]['p99_error_ms']:.3f} | {median[name]['late_per_1000']:.2f} | "
+        f"{median[name]['max_error_ms']:.2f} | {median[name]['updates_per_second']:.1f} | "
+        f"{median[name]['updates_ratio']:.2f}x |" for name in LOOPS)
+    bars = "\n\n".join(f"Bars, {name} (medians over rounds):\n\n" + bar_table(checks(median[name]))
+                        for name in LOOPS[1:])
+    return (f"## 4. Beside a busy process ({shared['machine']}; load: `{shared['load']}` at normal priority; "
+            f"{len(shared['rounds'])} rounds of {shared['episodes']} episodes; `{shared['command']}`)\n\n"
+            f"The control loop at normal priority; at real-time priority (SCHED_FIFO {shared['rt_priority']}) with "
+            "the learner at normal priority (`--rt-priority`); and with the learner at SCHED_FIFO "
+            f"{shared['rt_learner_priority']} too (`--rt-learner-priority`). The learner alone, beside the same "
+            f"load: {median['alone']['updates_per_second']:.1f} updates/s at normal priority, "
+            f"{median['alone, real-time']['updates_per_second']:.1f} at SCHED_FIFO {shared['rt_learner_priority']} "
+            "(medians); each loop's learner is compared with itself alone at its own priority.\n\n" + bars
+            + "\n\n| control loop | p99 error (ms) | late / 1000 | max error (ms) | updates/s | ratio to alone |\n"
+            + "| --- | ---: | ---: | ---: | ---: | ---: |\n" + medians
+            + "\n\n| round | case | p99 error (ms) | late / 1000 | max error (ms) | updates/s | ratio | host steal (%) "
+              "| 1-min load before/after |\n| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |\n"
+            + "\n".join(rows))
+
+
+def spikes_section(spikes: dict[str, Any]) -> str:
+    rows = []
+    for r in spikes["rounds"]:
+        found = r["spikes"]
+        counts = [("the GIL", sum(s["gil_after_the_wait_ms"] > SPIKE_MS for s in found)),
+                  ("the wait", sum(s["late_in_the_wait_ms"] > SPIKE_MS for s in found)),
+                  ("the loop", sum(s["loop_between_waits_ms"] > SPIKE_MS for s in found)),
+                  ("a collection", sum(bool(s["collections_ms_generation"]) for s in found)),
+                  ("the first update", sum(s["first_update"] for s in found)),
+                  ("page faults", sum(s["page_faults"] > 0 for s in found))]
+        worst = max(found, key=lambda s: s["error_ms"], default=None)
+        detail = "none" if worst is None else (
+            f"{worst['error_ms']:.1f} ms: wait {worst['late_in_the_wait_ms']:.1f}, GIL "
+            f"{worst['gil_after_the_wait_ms']:.1f}, loop {worst['loop_between_waits_ms']:.1f}, faults "
+            f"{worst['page_faults']}" + (f", gc {worst['collections_ms_generation']}"
+                                         if worst["collections_ms_generation"] else ""))
+        between = r["collections_between_episodes_ms"]
+        rows.append(f"| {r['round']} | {r['case']} | {r['p99_error_ms']:.3f} | {r['max_error_ms']:.2f} | "
+                    f"{len(found)} | {', '.join(f'{name} {count}' for name, count in counts)} | {detail} | "
+                    f"{r['collections_in_cycle']} | {max(between) if between else '-'} | {r['first_update_ms']} | "
+                    f"{r['updates_per_second']:.1f} | {r.get('host_steal_percent', math.nan):.2f} | "
+                    f"{r['loadavg_before'][0]:.1f} |")
+    return (f"## 5. Where a long period comes from ({spikes['machine']}; control loop at SCHED_FIFO "
+            f"{spikes['rt_priority']}, beside `{spikes['load']}`; {spikes['episodes']} episodes a run; "
+            f"`{spikes['command']}`)\n\n"
+            f"A spike is a step whose period erred by more than {spikes['spike_ms']:g} ms. Each is counted under "
+            "every suspect that overlapped it: a wait for the GIL after the engine's wait of more than that (the "
+            "GIL), the engine's wait ending that late (the wait: the OS), the loop's own time between two waits "
+            "over it (the loop), a garbage collection, the learner's first update, page faults of the control "
+            "thread in the step. The worst spike is given with its parts in ms.\n\n"
+            "| round | case | p99 error (ms) | max error (ms) | spikes | overlapping | the worst | collections during "
+            "steps | longest collection between episodes (ms) | first update (ms) | updates/s | host steal (%) | "
+            "1-min load |\n| ---: | --- | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |\n"
+            + "\n".join(rows))
 
 
 def compare_section(compare: dict[str, Any]) -> str:

@@ -10,8 +10,9 @@
 #   bash bench/run.sh sb3 [OPTS]      # pe_ddpg.sb3 in Stable-Baselines3 (about 30 minutes; not part of "all")
 #   bash bench/run.sh distributed [OPTS]  # Ape-X on Ray (issue 10; about 20 minutes; not part of "all")
 #   bash bench/run.sh soak [OPTS]         # Ape-X under faults on a 3-node local cluster (issue 25; 30 minutes)
-#   bash bench/run.sh realtime [OPTS]     # real-time control (issue 24): the bars (5 minutes) and the comparison
-#                                         # (about 2.5 hours, resumable); on an idle machine; not part of "all"
+#   bash bench/run.sh realtime [OPTS]     # real-time control (issues 24, 36): the bars (5 minutes), the comparison
+#                                         # (about 2.5 hours, resumable), beside a busy process and the spikes
+#                                         # (about 20 minutes, SCHED_FIFO: root or RLIMIT_RTPRIO); not part of "all"
 #
 # Environment: VENV (default .venv-bench), PYTHON (the interpreter that makes the venv, default python3).
 # torch stays pinned to 2.13.0 by requirements/cpu.txt: on this machine that is a local CPU wheel,

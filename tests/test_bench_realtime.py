@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from pe_ddpg.scheduling import SchedulingError, require_realtime_priority
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
@@ -35,7 +36,8 @@ def test_host_steal_is_a_share_of_the_blocks_processor_time_or_nothing_where_it_
 
 @pytest.mark.slow
 def test_the_realtime_bench_runs_every_part_and_resumes_the_comparison(tmp_path: Path) -> None:
-    command = [sys.executable, str(ROOT / "bench" / "realtime_bench.py"), "--quick", "--rates", "100",
+    command = [sys.executable, str(ROOT / "bench" / "realtime_bench.py"), "--quick", "--parts", "bars,jitter,compare",
+               "--rates", "100",
                "--batches", "64,256", "--out", str(tmp_path)]
     proc = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -65,3 +67,38 @@ def test_the_realtime_bench_runs_every_part_and_resumes_the_comparison(tmp_path:
     assert again.returncode == 0, again.stderr[-3000:]
     assert "compare: 100hz" not in again.stderr
     assert {path: path.stat().st_mtime_ns for path in stamps} == stamps
+
+
+def may_take_realtime_priority() -> bool:
+    try:
+        require_realtime_priority(20)
+    except SchedulingError:  # not Linux, or not permitted
+        return False
+    return True
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not may_take_realtime_priority(),
+                    reason="the shared and spikes parts run the control loop under SCHED_FIFO, which this process "
+                           "may not take (CI, as root, may)")
+def test_the_realtime_bench_runs_its_parts_beside_a_busy_process(tmp_path: Path) -> None:
+    command = [sys.executable, str(ROOT / "bench" / "realtime_bench.py"), "--quick", "--parts", "shared,spikes",
+               "--out", str(tmp_path)]
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    shared = json.loads((tmp_path / "realtime_shared.json").read_text())
+    (round_,) = shared["rounds"]
+    assert round_["alone"]["updates_per_second"] > 0
+    # Each loop ran under the scheduling it was meant to, as its episodes.csv read it back from the kernel.
+    assert [round_[loop]["rt_priority"] for loop in ("normal", "real-time", "real-time, learner too")] == [0, 20, 20]
+    assert all(len(round_[loop]["loadavg_before"]) == 3 for loop in ("normal", "real-time"))
+    spikes = json.loads((tmp_path / "realtime_spikes.json").read_text())
+    assert [r["case"] for r in spikes["rounds"]] == [
+        "collector as Python's", "collector between episodes",
+        "collector between episodes, learner at real-time priority"]
+    for r in spikes["rounds"]:
+        assert r["steps"] > 50 and all(spike["error_ms"] > spikes["spike_ms"] for spike in r["spikes"])
+    # Python's own collector ran during the steps or not; pe_ddpg's never does.
+    assert all(r["collections_in_cycle"] == 0 for r in spikes["rounds"][1:])
+    table = (tmp_path / "realtime.md").read_text()
+    assert "## 4. Beside a busy process" in table and "## 5. Where a long period comes from" in table

@@ -15,16 +15,21 @@ import shutil
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
-from pe_ddpg import preset, train
+from pe_ddpg import ReplayBuffer, loop_learner, preset, train
+from pe_ddpg.agent import Agent
 from pe_ddpg.config import ConfigError
+from pe_ddpg.loop_learner import BackgroundLearner
 from pe_ddpg.scheduling import ControlThread, SchedulingError, require_realtime_priority, thread_scheduling
+from pe_ddpg.stats import BetaSchedule
 
 PRIORITY = 10
 PLANT: dict[str, Any] = {"realtime": 0.01, "episodes": 2, "max_episode_steps": 60, "hidden_sizes": (32, 32),
@@ -67,7 +72,8 @@ class SchedulingProbe(PendulumEnv):
         learners = [thread.native_id for thread in threading.enumerate() if thread.name == "pe_ddpg-learner"]
         SchedulingProbe.seen.append({
             "loop": (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority),
-            "learner": [os.sched_getscheduler(tid) for tid in learners if tid is not None],
+            "learner": [(os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority) for tid in learners
+                        if tid is not None],
             "locked_kib": locked_kib(), "gc_enabled": gc.isenabled(),
             # (counting the frozen objects walks them all: once an episode is enough)
             "frozen": gc.get_freeze_count() if self.steps == 0 else None})
@@ -98,7 +104,7 @@ def test_the_loop_runs_at_real_time_priority_and_the_learner_at_normal(tmp_path:
     assert {step["loop"] for step in seen} == {(os.SCHED_FIFO, PRIORITY)}
     # The learner's thread was started before the loop took its priority, so it did not inherit it.
     learner_policies = {policy for step in seen for policy in step["learner"]}
-    assert learner_policies == {os.SCHED_OTHER}
+    assert learner_policies == {(os.SCHED_OTHER, 0)}
     assert all(not step["gc_enabled"] and step["frozen"] != 0 for step in seen)
     table = rows(tmp_path / "run")
     assert {float(row["rt_priority"]) for row in table} == {PRIORITY}
@@ -109,6 +115,43 @@ def test_the_loop_runs_at_real_time_priority_and_the_learner_at_normal(tmp_path:
     assert result.metrics["rt_priority"] == PRIORITY
     # Everything is put back: this thread's scheduling, the memory, the collector.
     assert thread_scheduling() == before and locked_kib() == 0 and gc.isenabled() and gc.get_freeze_count() == 0
+
+
+@permitted
+def test_the_learner_may_run_at_real_time_priority_below_the_loop(tmp_path: Path) -> None:
+    SchedulingProbe.seen = []
+    config = preset("default", **PLANT, env_id="pe_ddpg_test/SchedulingProbe-v0", rt_priority=PRIORITY,
+                    rt_learner_priority=PRIORITY - 1)
+    train(config, out=tmp_path / "run", progress=False)
+    assert {step["loop"] for step in SchedulingProbe.seen} == {(os.SCHED_FIFO, PRIORITY)}
+    # (the learner sets its own policy when its thread begins: the steps before that may see it unset)
+    learner = [tuple(step["learner"]) for step in SchedulingProbe.seen if step["learner"]]
+    assert learner[-1] == ((os.SCHED_FIFO, PRIORITY - 1),)
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+
+
+@permitted
+def test_a_real_time_learner_rests_for_its_share_of_the_time(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A thread that never sleeps under SCHED_FIFO meets the kernel's real-time budget (pe_ddpg.scheduling
+    # .rt_work_share); with the share set to a half, the learner's thread uses about half a processor.
+    monkeypatch.setattr(loop_learner, "rt_work_share", lambda: 0.5)
+    rng = np.random.default_rng(0)
+    buffer = ReplayBuffer(1000, 3, 1, seed=0)
+    for _ in range(200):
+        buffer.add(rng.standard_normal(3), rng.uniform(-1, 1, 1), -1.0, rng.standard_normal(3), False)
+    torch.manual_seed(0)
+    learner = BackgroundLearner(Agent(3, 1, hidden_sizes=(64, 64)), buffer, BetaSchedule(0.4, 1000), batch_size=64,
+                                learning_starts=1, rt_priority=PRIORITY)
+    with learner.running():
+        learner.step_taken(200)
+        thread = next(thread for thread in threading.enumerate() if thread.name == "pe_ddpg-learner")
+        assert thread.ident is not None
+        clock = time.pthread_getcpuclockid(thread.ident)
+        time.sleep(0.5)
+        cpu, wall = time.clock_gettime(clock), time.perf_counter()
+        time.sleep(2.0)
+        share = (time.clock_gettime(clock) - cpu) / (time.perf_counter() - wall)
+    assert learner.updates > 0 and 0.3 < share < 0.65
 
 
 def test_without_a_priority_the_loop_keeps_its_scheduling_and_the_collector_waits(tmp_path: Path) -> None:
@@ -188,6 +231,8 @@ def test_another_system_is_refused_rather_than_approximated(monkeypatch: pytest.
     ({"realtime": 0.01, "rt_priority": 0}, "from 1 to 99, got 0"),
     ({"realtime": 0.01, "rt_priority": 100}, "from 1 to 99, got 100"),
     ({"realtime": 0.01, "rt_priority": 10, "realtime_learner": "sequential"}, "sequential"),
+    ({"realtime": 0.01, "rt_learner_priority": 5}, "only with rt_priority"),
+    ({"realtime": 0.01, "rt_priority": 10, "rt_learner_priority": 10}, "below rt_priority"),
 ])
 def test_a_priority_that_cannot_apply_is_a_setting_error(changes: dict[str, Any], message: str) -> None:
     with pytest.raises(ConfigError, match=message):

@@ -104,7 +104,7 @@ def config_from_options(options: argparse.Namespace) -> Config:
     for name, option in (("algo", "algo"), ("env_id", "env"), ("episodes", "episodes"), ("seed", "seed"),
                          ("actors", "actors"), ("shards", "shards"), ("ray_address", "ray_address"),
                          ("ratio_tolerance", "ratio_tolerance"), ("realtime", "realtime"),
-                         ("rt_priority", "rt_priority")):
+                         ("rt_priority", "rt_priority"), ("rt_learner_priority", "rt_learner_priority")):
         if getattr(options, option, None) is not None:
             changes[name] = getattr(options, option)
     if getattr(options, "free_actors", False):
@@ -151,7 +151,9 @@ def _train(options: argparse.Namespace) -> int:
               f"updates/s from its first ({config.realtime_learner})")
         priority = int(timing["rt_priority"])
         print(f"control loop's thread: {f'real-time priority {priority}' if priority else 'normal scheduling'}, "
-              f"memory {'locked' if timing['memory_locked'] else 'not locked'}")
+              f"memory {'locked' if timing['memory_locked'] else 'not locked'}"
+              + (f"; learner's thread: real-time priority {config.rt_learner_priority}"
+                 if config.rt_learner_priority is not None else ""))
     elif result.metrics:
         metrics = result.metrics
         print(f"learner: {metrics['updates']:.0f} updates, {metrics['samples_per_insert']:.1f} "
@@ -432,6 +434,8 @@ def _parser() -> argparse.ArgumentParser:
     plant.add_argument("--rt-priority", type=int, metavar="N",
                        help="with --realtime: the control loop's thread under SCHED_FIFO at priority N (1-99; "
                             "Linux), the learner at normal priority; refused where the process may not")
+    plant.add_argument("--rt-learner-priority", type=int, metavar="N",
+                       help="with --rt-priority: the learner's thread under SCHED_FIFO too, at N below the loop's")
     train.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars (<out>/tensorboard)")
     train.add_argument("--quiet", action="store_true", help="no progress line")
     train.add_argument("--list-settings", action="store_true",

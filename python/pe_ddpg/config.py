@@ -40,7 +40,7 @@ PRIORITIZATION_SETTINGS = ("prioritization", "alpha", "priority_eps", "weight_no
 # Settings that only TD3's learner reads.
 TD3_SETTINGS = ("policy_delay", "target_noise", "target_noise_clip")
 # Settings that only a real-time run (realtime set) reads.
-REALTIME_SETTINGS = ("realtime_learner", "rt_priority")
+REALTIME_SETTINGS = ("realtime_learner", "rt_priority", "rt_learner_priority")
 # Settings that only a distributed run (actors set) reads.
 DISTRIBUTED_SETTINGS = ("shards", "ray_address", "weight_sync_every", "chunk_size", "samples_per_insert",
                         "ratio_tolerance", "learner_prefetch", "actor_noise_spread", "remote_timeout",
@@ -215,6 +215,12 @@ class Config:
     may not take the priority is refused before the run starts, never run at normal priority instead. None: the
     scheduling the process already has (docs/realtime.md)."""
 
+    rt_learner_priority: int | None = None
+    """With rt_priority: run the learner's thread under SCHED_FIFO too, at this priority, below rt_priority. The
+    control loop waits for the GIL whenever the learner holds it, and a learner at normal priority can be
+    preempted by any other process while it does; at real-time priority it runs until it hands the GIL over, at the
+    price of taking a core from the machine's other processes. None: the learner at normal priority."""
+
     device: Device = "cpu"
     """Where the learner's networks live and train: ``cpu``, or ``cuda`` (a CUDA build of torch and a GPU). Acting
     in the environment always runs on the CPU."""
@@ -328,9 +334,14 @@ class Config:
         if self.actors is not None:
             raise ConfigError("realtime does not apply with actors: a real-time run drives one plant, with its "
                               "learner beside it in this process; drop --actors or --realtime")
+        if self.rt_learner_priority is not None and self.rt_priority is None:
+            raise ConfigError("rt_learner_priority: only with rt_priority (--rt-priority N), the control loop's")
         if self.rt_priority is not None:
             if not 1 <= self.rt_priority <= 99:
                 raise ConfigError(f"rt_priority must be a SCHED_FIFO priority from 1 to 99, got {self.rt_priority}")
+            if self.rt_learner_priority is not None and not 1 <= self.rt_learner_priority < self.rt_priority:
+                raise ConfigError(f"rt_learner_priority must be from 1 to below rt_priority ({self.rt_priority}), "
+                                  f"got {self.rt_learner_priority}: the control loop comes before its learner")
             if self.realtime_learner != "async":
                 raise ConfigError("rt_priority runs the control loop at real-time priority beside a learner at "
                                   "normal priority; with realtime_learner='sequential' the updates would run at "

@@ -20,6 +20,7 @@ the lock at once. If the learner holds it, the loop acts with the previous weigh
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -33,6 +34,7 @@ from .agent import Agent
 from .buffers import AnyBuffer as Buffer
 from .config import Config
 from .networks import Actor
+from .scheduling import rt_work_share
 from .stats import BetaSchedule, UpdateStats
 
 __all__ = ["BackgroundLearner", "InlineLearner", "LearnerError", "LoopLearner", "make_learner",
@@ -41,6 +43,10 @@ __all__ = ["BackgroundLearner", "InlineLearner", "LearnerError", "LoopLearner", 
 SWITCH_INTERVAL = 2e-4
 """Seconds a thread may hold the GIL while another waits for it, during an asynchronous run (Python's default is
 5e-3: the control loop could wait that long for the learner's Python between two kernels)."""
+
+RT_CYCLE = 0.05
+"""Seconds of a real-time learner's cycle of work and rest (pe_ddpg.scheduling.rt_work_share gives the share that
+works): short beside the kernel's budget period, long beside an update."""
 
 PAUSE_TIMEOUT = 600.0
 """Seconds the control loop waits for the learner to finish its update before a checkpoint: far above an update's
@@ -101,12 +107,15 @@ class BackgroundLearner:
     it. Inside, the control loop calls :meth:`act` and :meth:`step_taken` (which never wait) at every step, and
     :meth:`paused` around a checkpoint or an evaluation; the learner's failure comes back from the next
     :meth:`step_taken` as :class:`LearnerError`.
+
+    ``rt_priority``: the thread runs under SCHED_FIFO at that priority (None: the scheduling of the thread that
+    starts it). pe_ddpg.scheduling says why a real-time control loop may want its learner there too.
     """
 
     def __init__(self, agent: Agent, buffer: Buffer, beta_at: BetaSchedule, *, batch_size: int,
-                 learning_starts: int) -> None:
+                 learning_starts: int, rt_priority: int | None = None) -> None:
         self.agent, self.buffer, self.beta_at = agent, buffer, beta_at
-        self.batch_size, self.learning_starts = batch_size, learning_starts
+        self.batch_size, self.learning_starts, self.rt_priority = batch_size, learning_starts, rt_priority
         self.updates = 0
         self.first_update_at: float | None = None
         """time.perf_counter() at the first update of this run (None before it)."""
@@ -183,7 +192,13 @@ class BackgroundLearner:
 
     def _run(self) -> None:
         try:
+            work_share = None
+            if self.rt_priority is not None:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
+                work_share = rt_work_share()
+            worked = 0.0  # seconds of updates since the last rest
             while self._ready_to_update():
+                begun = time.perf_counter()
                 beta = self.beta_at(self._steps)
                 batch = self.buffer.sample(self.batch_size, beta=beta)
                 update = self.agent.update(batch)
@@ -197,6 +212,10 @@ class BackgroundLearner:
                     for staged, parameter in zip(self._staging, self.agent.actor.parameters(), strict=True):
                         np.copyto(staged, parameter.cpu().numpy())
                     self._fresh = True
+                worked += time.perf_counter() - begun
+                if work_share is not None and work_share < 1.0 and worked >= work_share * RT_CYCLE:
+                    time.sleep(worked * (1.0 - work_share) / work_share)
+                    worked = 0.0
         except BaseException as error:  # the control loop ends the run with it
             self._error = error
         finally:
@@ -235,6 +254,6 @@ def make_learner(config: Config, agent: Agent, buffer: Buffer, beta_at: BetaSche
     """The background learner for an asynchronous real-time run, Algorithm 1's inline one for every other."""
     if config.realtime is not None and config.realtime_learner == "async":
         return BackgroundLearner(agent, buffer, beta_at, batch_size=config.batch_size,
-                                 learning_starts=config.learning_starts)
+                                 learning_starts=config.learning_starts, rt_priority=config.rt_learner_priority)
     return InlineLearner(agent, buffer, beta_at, batch_size=config.batch_size,
                          learning_starts=config.learning_starts, replay_period=config.replay_period)

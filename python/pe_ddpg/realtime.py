@@ -222,7 +222,8 @@ def realtime_metrics(timing: TimingSummary, learner: UpdateCount, scheduling: Sc
     learning = None if learner.first_update_at is None else time.perf_counter() - learner.first_update_at
     rate = learner.updates / learning if learning else math.nan
     return {**realtime_record(timing, rate, scheduling), "period_ms": 1e3 * timing.period,
-            "updates": learner.updates, "late_steps": timing.late_steps}
+            "period_error_max_ms": 1e3 * timing.max_error, "updates": learner.updates,
+            "late_steps": timing.late_steps}
 
 
 class RealTime(gym.Wrapper[ObsType, ActType, ObsType, ActType]):

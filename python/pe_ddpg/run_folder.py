@@ -64,7 +64,8 @@ EVALUATION_COLUMNS = ("episode", "total_steps", "mean_return", "std_return", "mi
 # it computes, not what it has computed up to the checkpoint.
 RESUMABLE_CHANGES = frozenset({"episodes", "steps", *OUTPUT_SETTINGS, "device", "actors", "ray_address",
                                "weight_sync_every", "chunk_size", "ratio_tolerance", "learner_prefetch",
-                               "remote_timeout", "startup_timeout", "rt_priority"})
+                               "remote_timeout", "startup_timeout", "rt_priority",
+                               "rt_learner_priority"})
 
 
 EpisodeCallback = Callable[[dict[str, float]], "bool | None"]

@@ -7,9 +7,13 @@ alone: Linux schedules threads, and ``sched_setscheduler`` with pid 0 sets the p
 (POSIX describes the call per process; Linux applies it per thread, which this module relies on and a test
 checks), so ``os.sched_setscheduler`` needs no help from the engine. A new thread inherits its creator's policy,
 so the loop raises its priority once the learner's thread has started: the learner, and the threads torch starts
-from it, stay at normal priority and take what the loop leaves. Memory is locked (``mlockall``, in the engine:
-Python has no call for it) where the process may lock all of it, so that no page the loop touches is faulted in
-or swapped back inside a period.
+from it, stay at normal priority and take what the loop leaves. Unless ``rt_learner_priority`` puts the learner
+under SCHED_FIFO too, below the loop: the loop waits for the GIL whenever the learner holds it, and a learner of
+normal priority that another process preempts keeps the GIL, and the loop waiting, until the kernel runs it
+again. A real-time learner rests for a share of its time (:func:`rt_work_share` says why).
+
+Memory is locked (``mlockall``, in the engine: Python has no call for it) where the process may lock all of it,
+so that no page the loop touches is faulted in or swapped back inside a period.
 
 Real-time priority orders the threads of this machine; it cannot give back time that the host of a virtual
 machine takes from it (steal), which the guest's scheduler never sees. docs/realtime.md has the measurements.
@@ -37,7 +41,8 @@ from ._core import lock_memory, unlock_memory
 if TYPE_CHECKING:
     from .config import Config
 
-__all__ = ["ControlThread", "Scheduling", "SchedulingError", "require_realtime_priority", "thread_scheduling"]
+__all__ = ["ControlThread", "Scheduling", "SchedulingError", "require_realtime_priority", "rt_work_share",
+           "thread_scheduling"]
 
 _CAP_SYS_NICE = 23
 _CAP_IPC_LOCK = 14
@@ -105,6 +110,25 @@ def _refusal(priority: int) -> str:
             f"'sudo prlimit --rtprio={priority} --pid $$' for this shell or '<user> - rtprio {priority}' in "
             f"/etc/security/limits.conf, or start the run under 'sudo chrt -f {priority}' without rt_priority "
             "(the learner then runs at that priority too)")
+
+
+def rt_work_share() -> float:
+    """The share of its time that a real-time thread with work always waiting (a learner) may run.
+
+    The kernel lets real-time threads run for sched_rt_runtime_us of every sched_rt_period_us (Linux's default:
+    0.95 s of every second) and then stops them all, on that processor, for the rest of the period (50 ms by
+    default): a thread of ours stopped while it holds the GIL stops the control loop for as long. So such a thread
+    rests for its part of every cycle and stays 0.05 below the budget; 1.0 where the kernel sets none, 0.9 where
+    it cannot be read.
+    """
+    try:
+        runtime, period = (int(Path(f"/proc/sys/kernel/sched_rt_{name}_us").read_text())
+                           for name in ("runtime", "period"))
+    except (OSError, ValueError):
+        return 0.9
+    if runtime < 0:
+        return 1.0
+    return max(0.1, min(1.0, runtime / period - 0.05))
 
 
 def _has_capability(bit: int) -> bool:
