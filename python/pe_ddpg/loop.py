@@ -108,7 +108,7 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
 
     learner = make_learner(config, agent, buffer, beta_at)
     try:
-        with learner.running(), control.running():  # the learner's thread starts first, at normal priority
+        with learner.running(), control.running():  # the learner's thread first: it inherits no priority
             while episodes_done < stop_at and not steps_spent():
                 started = time.perf_counter()
                 episode_return, episode_steps = 0.0, 0
