@@ -12,6 +12,7 @@
 #include <utility>
 #include <vector>
 
+#include "memory_lock.hpp"
 #include "precise_wait.hpp"
 #include "replay_buffer.hpp"
 
@@ -777,6 +778,17 @@ PYBIND11_MODULE(_core, m) {
       "Raises:\n"
       "    TypeError: an argument that is not a number.\n"
       "    ValueError: NaN or more than a week for ``seconds``, or ``spin`` outside ``[0, a week]``.");
+
+  // For pe_ddpg.scheduling's real-time control thread: Python's os module has no mlockall.
+  m.def("lock_memory", &pe_ddpg::lock_memory,
+        "Lock every page of the process in RAM, now and as it maps more.\n\n"
+        "mlockall with ``MCL_CURRENT | MCL_FUTURE``: a real-time control thread then takes no page fault.\n\n"
+        "Returns:\n"
+        "    int: 0, or the errno that refused it (``ENOSYS`` where the system has no mlockall).");
+  m.def("unlock_memory", &pe_ddpg::unlock_memory,
+        "Undo :func:`lock_memory` (munlockall).\n\n"
+        "Returns:\n"
+        "    int: 0, or the errno that refused it.");
 
   py::class_<Batch>(m, "Batch",
                     "A sampled batch: fresh arrays, owned by the caller, whose leading dimension is the batch size.")

@@ -156,3 +156,9 @@ class ReplayBuffer(_Buffer):
 
 def precise_wait(seconds: float, spin: float) -> float:
     """Wait ``seconds`` from the call, precisely, without the GIL."""
+
+def lock_memory() -> int:
+    """Lock every page of the process in RAM, now and as it maps more."""
+
+def unlock_memory() -> int:
+    """Undo :func:`lock_memory` (munlockall)."""

@@ -291,6 +291,14 @@ class Config:
     """``async``: a learner thread updates as fast as it can beside the control loop (Yuan & Mahmood, 2022);
     ``sequential``: Algorithm 1's updates inside the loop, each step waiting for its own (for comparison)."""
 
+    rt_priority: int | None = setting(None, REALTIME, resumable=True)
+    """SCHED_FIFO priority of the control loop's thread, 1 to 99 (Linux; the ``async`` learner); refused before the
+    run starts where not permitted, never ignored. None: the process's own scheduling (docs/guide/realtime.md)."""
+
+    rt_learner_priority: int | None = setting(None, REALTIME, resumable=True)
+    """SCHED_FIFO priority of the learner's thread, below rt_priority, so that a preempted learner cannot hold the
+    GIL the loop waits for; None: the learner at normal priority."""
+
     actors: int | None = setting(None, DISTRIBUTED, check=check_positive, resumable=True)
     """N >= 1: Ape-X on Ray (the ``ray`` extra), N rollout actors feeding prioritized replay shards that one learner
     samples (docs/guide/distributed.md). None: the single-process loop."""
@@ -348,12 +356,25 @@ class Config:
 
     def _check_realtime(self) -> None:
         if self.realtime is None:
-            if self.realtime_learner != Config.realtime_learner:
-                raise ConfigError("realtime_learner: only for a real-time run; set realtime (--realtime PERIOD) too")
+            for name, info in settings().items():
+                if info.part is REALTIME and name != REALTIME.switch and getattr(self, name) != getattr(Config, name):
+                    raise ConfigError(f"{name}: only for a real-time run; set realtime (--realtime PERIOD) too")
             return
         if self.actors is not None:
             raise ConfigError("realtime does not apply with actors: a real-time run drives one plant, with its "
                               "learner beside it in this process; drop --actors or --realtime")
+        if self.rt_learner_priority is not None and self.rt_priority is None:
+            raise ConfigError("rt_learner_priority: only with rt_priority (--rt-priority N), the control loop's")
+        if self.rt_priority is not None:
+            if not 1 <= self.rt_priority <= 99:
+                raise ConfigError(f"rt_priority must be a SCHED_FIFO priority from 1 to 99, got {self.rt_priority}")
+            if self.rt_learner_priority is not None and not 1 <= self.rt_learner_priority < self.rt_priority:
+                raise ConfigError(f"rt_learner_priority must be from 1 to below rt_priority ({self.rt_priority}), "
+                                  f"got {self.rt_learner_priority}: the control loop comes before its learner")
+            if self.realtime_learner != "async":
+                raise ConfigError("rt_priority runs the control loop at real-time priority beside a learner at "
+                                  "normal priority; with realtime_learner='sequential' the updates would run at "
+                                  "real-time priority too: drop one of them")
 
     def _check_distributed(self) -> None:
         if self.actors is None:
