@@ -1,22 +1,32 @@
-"""Issue 6's guarantees: no drift over 1e7 updates, and checkpoints that survive a crash."""
+"""Issue 6's guarantees: no drift over 1e7 updates, and checkpoints that survive a crash; issue 35's: a damaged
+checkpoint is skipped, whatever is damaged."""
 
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import math
-import os
+import shutil
 import sys
 import textwrap
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
-from pe_ddpg import CheckpointError, PrioritizedReplayBuffer, preset, train
-from pe_ddpg.checkpoint import latest_checkpoint, read_checkpoint
+from damage import DAMAGES, Damage, read_manifest, resign, rewrite_buffer_header, tree_hash, write_manifest
+from pe_ddpg import CheckpointError, Config, PrioritizedReplayBuffer, load_agent, preset, train
+from pe_ddpg.agent import Agent
+from pe_ddpg.buffers import make_buffer
+from pe_ddpg.checkpoint import (
+    latest_checkpoint,
+    newest_header,
+    read_agent_state,
+    read_checkpoint,
+    read_newest_intact,
+    write_checkpoint,
+)
 from processes import child_process
 
 
@@ -133,22 +143,143 @@ def test_resume_falls_back_to_the_newest_intact_checkpoint(tmp_path: Path, name:
     assert read_checkpoint(tmp_path / "run" / "checkpoints" / "episode-000004").episodes_done == 4
 
 
-class _RunsCode:
-    def __reduce__(self) -> tuple[object, tuple[str]]:
-        return (os.system, ("touch pwned",))
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run with checkpoints after episodes 2 and 4, made once: each test damages a copy."""
+    out = tmp_path_factory.mktemp("trained") / "run"
+    train(preset("thesis", **FAST), out=out, progress=False)
+    return out
 
 
-def test_loading_a_checkpoint_never_runs_code_from_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.chdir(tmp_path)
-    train(preset("thesis", **FAST), out=tmp_path / "run", progress=False)
-    checkpoint = latest_checkpoint(tmp_path / "run" / "checkpoints")
-    assert checkpoint is not None
-    torch.save({"agent": _RunsCode(), "torch_rng": torch.get_rng_state()}, checkpoint / "agent.pt")
-    # Make the manifest agree with the planted file, so only the loader stands in the way.
-    manifest = json.loads((checkpoint / "state.json").read_text())
-    data = (checkpoint / "agent.pt").read_bytes()
-    manifest["files"]["agent.pt"] = {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
-    (checkpoint / "state.json").write_text(json.dumps(manifest))
-    with pytest.raises(CheckpointError, match="cannot be read"):
-        read_checkpoint(checkpoint)
-    assert not (tmp_path / "pwned").exists()
+@pytest.fixture
+def run(trained: Path, tmp_path: Path) -> Path:
+    shutil.copytree(trained, tmp_path / "run")
+    return tmp_path / "run"
+
+
+def _warnings(caplog: pytest.LogCaptureFixture) -> list[str]:
+    return [record.getMessage() for record in caplog.records if record.name == "pe_ddpg"]
+
+
+@pytest.mark.parametrize("case", DAMAGES, ids=str)
+def test_a_damaged_checkpoint_is_refused_in_one_line_and_skipped_by_every_reader(
+        run: Path, case: Damage, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(run.parent)  # where the crafted pickle would write the file it names
+    newest, older = run / "checkpoints" / "episode-000004", run / "checkpoints" / "episode-000002"
+    case.damage(newest)
+    before = tree_hash(run)
+    with pytest.raises(CheckpointError) as refused:
+        read_checkpoint(newest, sizes=(3, 1))
+    text = str(refused.value)
+    assert text.startswith(f"{newest}: ") and case.message in text, text
+    assert text.isprintable() and "weights_only" not in text and "Traceback" not in text
+    # The resume's reader (the single-process loop's and the distributed driver's) falls back.
+    found = read_newest_intact(run / "checkpoints", partial(read_checkpoint, sizes=(3, 1)))
+    assert found is not None and found.path == older and found.episodes_done == 2
+    [warning] = _warnings(caplog)
+    assert warning == f"skipped checkpoint episode-000004: {text.removeprefix(f'{newest}: ')}; using episode-000002"
+    # So do evaluate's and export's (load_agent), and the study's look at the newest header where state.json is bad.
+    caplog.clear()
+    agent, _ = load_agent(run)
+    assert agent.updates == read_agent_state(older if case.agent else newest)[1]["updates"]
+    assert len(_warnings(caplog)) == (1 if case.agent else 0)
+    header = newest_header(run / "checkpoints")  # state.json's fields, but not the RNG states, which it never reads
+    assert header is not None and header.episodes_done == (2 if case.agent and "state.json" in case.message else 4)
+    assert tree_hash(run) == before, "reading a damaged checkpoint must change nothing"
+    assert not (run.parent / "pwned").exists()
+
+
+@pytest.mark.parametrize("case", [DAMAGES[0], DAMAGES[6], DAMAGES[11]], ids=str)
+def test_a_resume_past_a_damaged_checkpoint_redoes_its_episodes(run: Path, case: Damage,
+                                                                caplog: pytest.LogCaptureFixture) -> None:
+    first_time = _rows(run)
+    newest = run / "checkpoints" / "episode-000004"
+    case.damage(newest)
+    damaged = {path.name: path.read_bytes() for path in newest.iterdir()}
+    resumed = train(preset("thesis", **FAST), out=run, progress=False, resume=True)
+    [warning] = _warnings(caplog)
+    assert warning.startswith("skipped checkpoint episode-000004: ") and case.message in warning
+    assert len(resumed.returns) == 4 and _rows(run) == first_time
+    assert read_checkpoint(newest).episodes_done == 4
+    # Set aside while the run redid its episodes, and removed only when the new checkpoint took its place.
+    assert not (run / "checkpoints" / "skipped-episode-000004").exists() and damaged != {
+        path.name: path.read_bytes() for path in newest.iterdir()}
+
+
+def test_a_checkpoint_refused_everywhere_is_refused_in_one_line_and_nothing_changes(run: Path) -> None:
+    for path in (run / "checkpoints").iterdir():
+        DAMAGES[3].damage(path)
+    before = tree_hash(run)
+    with pytest.raises(CheckpointError, match=r"no intact checkpoint in .*: episode-000004: state\.json is not one "
+                       r"pe_ddpg wrote \(nested too deeply\); episode-000002: "):
+        train(preset("thesis", **FAST).replace(episodes=6), out=run, progress=False, resume=True)
+    assert tree_hash(run) == before
+
+
+def test_a_checkpoint_of_format_1_still_resumes_and_is_checked_but_for_its_own_checksum(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """tests/data/run-format1: a run of two episodes written by pe_ddpg before state.json had a checksum."""
+    run = tmp_path / "run"
+    shutil.copytree(Path(__file__).parent / "data" / "run-format1", run)
+    old = run / "checkpoints" / "episode-000002"
+    assert "sha256" not in read_manifest(old) and read_manifest(old)["format"] == 1
+    assert read_checkpoint(old, sizes=(3, 1)).episodes_done == 2
+    config = Config.from_dict(json.loads((run / "config.json").read_text()))
+    first_two = _rows(run)
+    resumed = train(config.replace(episodes=3), out=run, progress=False, resume=True)
+    assert len(resumed.returns) == 3 and _rows(run)[:2] == first_two and not _warnings(caplog)
+    assert read_manifest(run / "checkpoints" / "episode-000003")["format"] == 2
+    # Altered without its checksum to say so, a format-1 state.json is still checked field by field.
+    manifest = read_manifest(old)
+    (old / "state.json").write_text(json.dumps({**manifest, "total_steps": "forty"}))
+    with pytest.raises(CheckpointError, match=r"state\.json is not one pe_ddpg wrote \(total_steps is 'forty', "
+                       r"not a whole number >= 0\)"):
+        read_checkpoint(old)
+
+
+def test_a_new_checkpoint_has_a_checksum_that_covers_its_metadata(run: Path) -> None:
+    newest = run / "checkpoints" / "episode-000004"
+    manifest = read_manifest(newest)
+    assert manifest["format"] == 2
+    write_manifest(newest, manifest)  # recomputed the way docs/hardening.md describes: the same
+    assert read_manifest(newest)["sha256"] == manifest["sha256"]
+    for key, value in [("episodes_done", 3), ("total_steps", 1), ("counters", {"updates": 1})]:
+        (newest / "state.json").write_text(json.dumps({**manifest, key: value}))
+        with pytest.raises(CheckpointError, match=r"state\.json is corrupt \(it does not match its own checksum\)"):
+            read_checkpoint(newest)
+
+
+@pytest.mark.parametrize("case", [DAMAGES[0], DAMAGES[10], DAMAGES[11]], ids=str)
+def test_a_distributed_checkpoint_with_a_damaged_file_is_skipped(tmp_path: Path, case: Damage,
+                                                                 caplog: pytest.LogCaptureFixture) -> None:
+    """The distributed driver's checkpoints (one buffer per shard, the actors' RNG states) read as it resumes them,
+    without Ray: written here as its _save_checkpoint writes them."""
+    config = preset("thesis", **FAST).replace(actors=2, shards=2, buffer_size=1001)
+    agent = Agent.from_config(config, 3, 1)
+    shards = [make_buffer(config, 3, 1, seed=k, capacity=capacity) for k, capacity in enumerate((501, 500))]
+    actor = {"noise": {"rng": np.random.default_rng(1).bit_generator.state, "state": [0.5]},
+             "random_actions": np.random.default_rng(2).bit_generator.state,
+             "env": np.random.default_rng(3).bit_generator.state}
+    for episodes in (2, 4):
+        write_checkpoint(tmp_path, config=config, episodes_done=episodes, total_steps=100 * episodes,
+                         agent_state=agent.state_dict(), buffer=shards, keep=2,
+                         rng_states={"learner": np.random.default_rng(4).bit_generator.state,
+                                     "actors": [actor, None]},
+                         counters={"updates": 5, "samples": 7, "inserts": 9, "lost": 0})
+    newest = tmp_path / "episode-000004"
+    if case.damage is DAMAGES[11].damage:  # the capacity of shard 1's buffer
+        rewrite_buffer_header(newest / "buffer-shard01.bin",
+                              lambda header: json.dumps({**header, "arguments": {
+                                  **header["arguments"], "capacity": 10**15}}).encode())
+        resign(newest)
+        message = case.message.replace("buffer.bin", "buffer-shard01.bin")
+    else:
+        case.damage(newest)
+        message = case.message
+    before = tree_hash(tmp_path)
+    found = read_newest_intact(tmp_path, partial(read_checkpoint, sizes=(3, 1)))
+    assert found is not None and found.episodes_done == 2 and len(found.buffers) == 2
+    assert found.rng_states["actors"][1] is None and found.counters["inserts"] == 9
+    [warning] = _warnings(caplog)
+    assert warning.startswith("skipped checkpoint episode-000004: ") and message in warning
+    assert tree_hash(tmp_path) == before

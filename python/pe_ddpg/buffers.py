@@ -8,6 +8,7 @@ module adds saving, loading and pickling, which need no speed.
 from __future__ import annotations
 
 import json
+import math
 import os
 import struct
 import zlib
@@ -18,6 +19,7 @@ import numpy as np
 
 from . import _core
 from ._files import atomic_write
+from ._text import one_line
 from .config import Config, ConfigError
 
 __all__ = [
@@ -40,6 +42,8 @@ _ARRAYS = ("rows", "generations", "steps", "priorities", "ranks")
 # Every array starts at a multiple of this, so that loading can use the bytes in place.
 _ALIGNMENT = 64
 _SCALARS = ("size", "cursor", "max_priority", "rng_state")
+# The dtypes the engine's arrays have (float32 rows, float64 priorities, int64 counts), in either byte order.
+_DTYPES = frozenset(f"{order}{kind}" for order in "<>" for kind in ("f4", "f8", "i8"))
 
 _Buffer = TypeVar("_Buffer", bound="_Persistence")
 
@@ -212,15 +216,23 @@ def _load(path: str | os.PathLike[str], expected: type[Any] | None) -> Any:
         header, arrays = _parse(data)
         kinds = {cls._KIND: cls for cls in (PrioritizedReplayBuffer, RankPrioritizedReplayBuffer, ReplayBuffer)}
         kind = header["kind"]
-        if kind not in kinds:
+        if not isinstance(kind, str) or kind not in kinds:
             raise BufferFileError(f"unknown buffer kind {kind!r}")
         if expected is not None and kind != expected._KIND:
             raise BufferFileError(f"holds a {kind}, not a {expected._KIND}")
+        if not isinstance(header["arguments"], dict):
+            raise BufferFileError("the header's arguments are not a mapping")
         return _rebuild(expected or kinds[kind], header["arguments"], {**header["state"], **arrays})
     except BufferFileError as error:
-        raise BufferFileError(f"{path}: {error}") from None
-    except (ValueError, TypeError, KeyError) as error:
-        raise BufferFileError(f"{path}: not a valid buffer file ({error})") from None
+        raise BufferFileError(f"{path}: {one_line(error)}") from None
+    except MemoryError as error:
+        # The engine checks the memory a capacity needs before it allocates any, so this is its refusal.
+        raise BufferFileError(f"{path}: describes a buffer this machine cannot hold ({one_line(error)})") from None
+    except RecursionError:
+        raise BufferFileError(f"{path}: not a valid buffer file (its header is nested too deeply)") from None
+    except (ValueError, TypeError, KeyError, IndexError, OverflowError, RuntimeError) as error:
+        # RuntimeError: pybind11's cast_error, for a header value of a type the engine cannot take.
+        raise BufferFileError(f"{path}: not a valid buffer file ({type(error).__name__}: {one_line(error)})") from None
 
 
 def _rebuild(cls: type[Any], arguments: dict[str, Any], state: dict[str, Any]) -> Any:
@@ -259,23 +271,47 @@ def _parse(data: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     if offset > body_end:
         raise BufferFileError("truncated inside the header")
     header = json.loads(data[_PREAMBLE.size:offset])
+    if not isinstance(header, dict) or not isinstance(header.get("arrays"), list):
+        raise BufferFileError("the header is not a mapping with a list of arrays")
     arrays: dict[str, np.ndarray] = {}
     for spec in header["arrays"]:
-        if spec["name"] not in _ARRAYS:
-            raise BufferFileError(f"unknown array {spec['name']!r}")
-        dtype = np.dtype(spec["dtype"])
-        shape = tuple(int(n) for n in spec["shape"])
-        nbytes = dtype.itemsize * int(np.prod(shape, dtype=np.int64))
+        name, dtype, shape = _array_spec(spec)
+        nbytes = dtype.itemsize * math.prod(shape)
         if offset % _ALIGNMENT or offset + nbytes > body_end:
-            raise BufferFileError(f"truncated inside the array {spec['name']!r}")
+            raise BufferFileError(f"truncated inside the array {name!r}")
         raw = np.frombuffer(data, dtype=dtype, count=nbytes // dtype.itemsize, offset=offset).reshape(shape)
-        arrays[spec["name"]] = raw if dtype.isnative else raw.astype(dtype.newbyteorder("="))
+        arrays[name] = raw if dtype.isnative else raw.astype(dtype.newbyteorder("="))
         offset += nbytes + _padding(nbytes)
     if offset != body_end:
         raise BufferFileError(f"{body_end - offset} unexpected bytes after the arrays")
-    if set(header["state"]) != set(_SCALARS):
-        raise BufferFileError(f"header state has fields {sorted(header['state'])}, expected {sorted(_SCALARS)}")
+    if not isinstance(header.get("state"), dict) or set(header["state"]) != set(_SCALARS):
+        state = header.get("state")
+        raise BufferFileError(f"header state has fields {sorted(state) if isinstance(state, dict) else state!r}, "
+                              f"expected {sorted(_SCALARS)}")
+    state = header["state"]
+    rng_state = state["rng_state"]
+    if (type(state["size"]) is not int or type(state["cursor"]) is not int
+            or type(state["max_priority"]) not in (int, float) or not isinstance(rng_state, list)
+            or len(rng_state) != 4 or not all(type(word) is int for word in rng_state)):
+        raise BufferFileError("header state must hold whole numbers size and cursor, a number max_priority and "
+                              "four whole numbers rng_state")
     return header, arrays
+
+
+def _array_spec(spec: object) -> tuple[str, np.dtype[Any], tuple[int, ...]]:
+    """An array's name, dtype and shape from its header entry, each checked: the shape is what the file's bytes are
+    measured against, so it must be whole numbers (in Python's integers, which cannot overflow)."""
+    if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
+        raise BufferFileError(f"an array's entry is not a mapping with a name: {spec!r}")
+    name = spec["name"]
+    if name not in _ARRAYS:
+        raise BufferFileError(f"unknown array {name!r}")
+    if not isinstance(spec.get("dtype"), str) or spec["dtype"] not in _DTYPES:
+        raise BufferFileError(f"the array {name!r} has the dtype {spec.get('dtype')!r}, not one the engine stores")
+    shape = spec.get("shape")
+    if not isinstance(shape, list) or not all(type(n) is int and n >= 0 for n in shape):
+        raise BufferFileError(f"the array {name!r} has the shape {shape!r}, not a list of whole numbers")
+    return name, np.dtype(spec["dtype"]), tuple(shape)
 
 
 def make_buffer(config: Config, obs_dim: int, act_dim: int, seed: int, capacity: int | None = None) -> AnyBuffer:

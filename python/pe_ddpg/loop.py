@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import gymnasium as gym
@@ -63,7 +64,8 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
         episodes_done = total_steps = 0
 
         path = Path(out) if out is not None else default_run_path(config)
-        checkpoint = read_newest_intact(path / "checkpoints", read_checkpoint) if resume else None
+        checkpoint = read_newest_intact(path / "checkpoints", partial(read_checkpoint, sizes=(obs_dim, act_dim))
+                                        ) if resume else None
         if resume:
             require_resumable(path, config, checkpoint)
         if checkpoint is not None:

@@ -16,6 +16,7 @@ import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, cast
 
@@ -69,7 +70,8 @@ def train_distributed(config: Config, *, out: str | Path | None, resume: bool, p
     torch.manual_seed(config.seed)  # torch's threads and subnormal flushing are set by pe_ddpg.train
     agent = Agent.from_config(config, obs_dim, act_dim)
     path = Path(out) if out is not None else default_run_path(config)
-    checkpoint = read_newest_intact(path / "checkpoints", read_checkpoint) if resume else None
+    checkpoint = read_newest_intact(path / "checkpoints", partial(read_checkpoint, sizes=(obs_dim, act_dim))
+                                    ) if resume else None
     if resume:
         require_resumable(path, config, checkpoint)
     if checkpoint is not None:
