@@ -424,3 +424,65 @@ def test_files_describing_unreachable_states_are_rejected(edit, saved, tmp_path)
     path.write_bytes(UNREACHABLE[edit](saved[PrioritizedReplayBuffer]))
     with pytest.raises(BufferFileError):
         PrioritizedReplayBuffer.load(path)
+
+
+def _edited(field: str, value: object):
+    def edit(header: dict) -> bytes:
+        part, _, key = field.partition(".")
+        if key:
+            header[part][key] = value
+        else:
+            header[part] = value
+        return json.dumps(header).encode()
+    return edit
+
+
+def _first_array(key: str, value: object):
+    def edit(header: dict) -> bytes:
+        header["arrays"][0][key] = value
+        return json.dumps(header).encode()
+    return edit
+
+
+DEEP = b"[" * 100_000 + b"]" * 100_000
+
+# Headers with a valid checksum that no save() writes: each must be a BufferFileError naming the file, never a
+# MemoryError, RecursionError or another exception from deeper down.
+HOSTILE_HEADERS = [
+    ("capacity 1e15", _edited("arguments.capacity", 10**15), "describes a buffer this machine cannot hold"),
+    ("capacity past 64 bits", _edited("arguments.capacity", 10**30), "capacity is too large"),
+    ("observations past 64 bits", _edited("arguments.obs_shape", [10**12, 10**12]),
+     "describes a buffer this machine cannot hold"),
+    ("nested 100,000 deep", lambda header: DEEP, "its header is nested too deeply"),
+    ("nested deep inside", lambda header: json.dumps({**header, "state": "?"}).encode().replace(b'"?"', DEEP),
+     "its header is nested too deeply"),
+    ("a list", lambda header: b"[1, 2]", "the header is not a mapping with a list of arrays"),
+    ("not UTF-8", lambda header: b'{"kind": "\xff"}', "UnicodeDecodeError"),
+    ("a kind that is a list", _edited("kind", ["x"]), "unknown buffer kind ['x']"),
+    ("a kind with escape codes", _edited("kind", "\x1b[31mred\nline"), r"unknown buffer kind '\x1b[31mred\nline'"),
+    ("arguments that are a list", _edited("arguments", [1]), "the header's arguments are not a mapping"),
+    ("an argument the constructor lacks", _edited("arguments.seed", 3), "multiple values for keyword argument 'seed'"),
+    ("an object dtype", _first_array("dtype", "|O"), "has the dtype '|O', not one the engine stores"),
+    ("a shape past 64 bits", _first_array("shape", [2**40, 2**40]), "truncated inside the array"),
+    ("a negative shape", _first_array("shape", [-1, 4]), "has the shape [-1, 4], not a list of whole numbers"),
+    ("an array entry that is text", lambda header: json.dumps({**header, "arrays": ["rows"]}).encode(),
+     "an array's entry is not a mapping with a name"),
+    ("a max priority as text", _edited("state.max_priority", "high"), "a number max_priority"),
+    ("an RNG state as a mapping", _edited("state.rng_state", {"a": 1}), "four whole numbers rng_state"),
+]
+
+
+@pytest.mark.parametrize(("edit", "message"), [case[1:] for case in HOSTILE_HEADERS],
+                         ids=[case[0] for case in HOSTILE_HEADERS])
+def test_a_hostile_header_is_a_buffer_file_error_naming_the_file(saved, tmp_path, edit, message):
+    header, body = split(saved[PrioritizedReplayBuffer])
+    encoded = edit(header)
+    encoded += b" " * (-(PREAMBLE.size + len(encoded)) % 64)
+    data = PREAMBLE.pack(b"PEDDPGRB", FORMAT_VERSION, len(encoded)) + encoded + body
+    path = tmp_path / "hostile.bin"
+    path.write_bytes(data + struct.pack("<I", zlib.crc32(data)))
+    for load in (load_buffer, PrioritizedReplayBuffer.load):
+        with pytest.raises(BufferFileError) as refused:
+            load(path)
+        text = str(refused.value)
+        assert text.startswith(f"{path}: ") and message in text and text.isprintable(), text

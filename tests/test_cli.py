@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -13,6 +14,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from damage import DAMAGES, Damage, tree_hash
 from pe_ddpg import Config, ConfigError, preset, train
 from pe_ddpg.checkpoint import latest_checkpoint
 from pe_ddpg.cli import main
@@ -231,6 +233,61 @@ def test_resume_and_evaluate_skip_a_corrupt_newest_checkpoint_with_one_line(
     code, _, err = run_cli(["train", "--episodes", "5", "--out", str(run), "--resume", *TINY], capsys)
     one_line_error(code, err, 2, "no intact checkpoint in")
     assert snapshot(run) == before
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A TINY run of three episodes (checkpoints after 2 and 3), made once: each test damages a copy."""
+    out = tmp_path_factory.mktemp("tiny") / "run"
+    assert main(["train", "--episodes", "3", "--out", str(out), *TINY]) == 0
+    return out
+
+
+@pytest.mark.parametrize("case", DAMAGES, ids=str)
+def test_a_damaged_checkpoint_is_skipped_at_the_command_line_in_one_line(
+        tiny_run: Path, tmp_path: Path, case: Damage, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)  # where the crafted pickle would write the file it names
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    newest, older = run / "checkpoints" / "episode-000003", run / "checkpoints" / "episode-000002"
+    case.damage(newest)
+    before = tree_hash(run)
+    skipped = re.compile(rf"pe-ddpg: skipped checkpoint episode-000003: [^\n]*{re.escape(case.message)}[^\n]*; "
+                         r"using episode-000002\n")
+    code, out, err = run_cli(["evaluate", "--checkpoint", str(run), "--episodes", "1"], capsys)
+    assert code == 0 and "mean return" in out
+    assert skipped.fullmatch(err) if case.agent else err == "", err
+    code, out, err = run_cli(["export", str(run), "--format", "torchscript", "--out", str(tmp_path / "policy.pt")],
+                             capsys)
+    assert code == 0 and (tmp_path / "policy.pt").is_file()
+    assert skipped.fullmatch(err) if case.agent else err == "", err
+    assert tree_hash(run) == before
+    # With every checkpoint damaged so, a resume (and an evaluation, where it sees the damage) is refused in one
+    # line and changes nothing.
+    case.damage(older)
+    before = tree_hash(run)
+    code, _, err = run_cli(["train", "--episodes", "4", "--out", str(run), "--resume", *TINY], capsys)
+    one_line_error(code, err, 2, "no intact checkpoint in")
+    assert case.message in err and "\x1b" not in err and "weights_only" not in err
+    if case.agent:
+        code, _, err = run_cli(["evaluate", "--checkpoint", str(run), "--episodes", "1"], capsys)
+        one_line_error(code, err, 2, "no intact checkpoint in")
+    assert tree_hash(run) == before
+    assert not (tmp_path / "pwned").exists()
+
+
+@pytest.mark.parametrize("case", [DAMAGES[0], DAMAGES[7], DAMAGES[12]], ids=str)
+def test_a_resume_at_the_command_line_goes_on_from_the_newest_intact_checkpoint(
+        tiny_run: Path, tmp_path: Path, case: Damage, capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    case.damage(run / "checkpoints" / "episode-000003")
+    code, out, err = run_cli(["train", "--episodes", "4", "--out", str(run), "--resume", *TINY], capsys)
+    assert code == 0 and "4 episodes" in out
+    assert err.count("\n") == 1 and err.startswith("pe-ddpg: skipped checkpoint episode-000003: ")
+    assert case.message in err and err.endswith("; using episode-000002\n")
+    assert [row.split(",")[0] for row in (run / "episodes.csv").read_text().splitlines()[1:]] == ["1", "2", "3", "4"]
 
 
 def test_a_resume_past_a_corrupt_checkpoint_keeps_intact_ones_in_rotation(
