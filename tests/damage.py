@@ -141,6 +141,12 @@ def _learning_rate_as_text(checkpoint: Path) -> None:
     _save_agent(checkpoint, state)
 
 
+def _torch_rng_state_of_noise(checkpoint: Path) -> None:
+    tensors = torch.load(checkpoint / "agent.pt", weights_only=True)
+    torch.save({**tensors, "torch_rng": torch.full_like(tensors["torch_rng"], 7)}, checkpoint / "agent.pt")
+    resign(checkpoint)
+
+
 class _RunsCode:
     def __reduce__(self) -> tuple[object, tuple[str]]:
         import os
@@ -201,6 +207,8 @@ DAMAGES = [
            "agent.pt's optimizer state does not fit its networks"),
     Damage("a learning rate as text", _learning_rate_as_text,
            "agent.pt's optimizer settings are not those of its config's agent"),
+    Damage("a torch RNG state of noise", _torch_rng_state_of_noise,
+           "agent.pt's torch RNG state is not one torch can take"),
     Damage("crafted pickle as agent.pt", _crafted_pickle,
            "agent.pt is not a checkpoint pe_ddpg wrote (it holds objects other than tensors and plain containers"),
     Damage("buffer.bin of capacity 1e15", _huge_capacity,
@@ -209,3 +217,9 @@ DAMAGES = [
     Damage("buffer header nested 100,000 deep", _deep_buffer_header,
            "buffer.bin: not a valid buffer file (its header is nested too deeply)", agent=False),
 ]
+
+
+def named(*names: str) -> list[Damage]:
+    """The cases of these names, for a test that runs a few of them."""
+    by_name = {case.name: case for case in DAMAGES}
+    return [by_name[name] for name in names]

@@ -14,7 +14,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from damage import DAMAGES, Damage, tree_hash
+from damage import DAMAGES, Damage, named, tree_hash
 from pe_ddpg import Config, ConfigError, preset, train
 from pe_ddpg.checkpoint import latest_checkpoint
 from pe_ddpg.cli import main
@@ -277,7 +277,8 @@ def test_a_damaged_checkpoint_is_skipped_at_the_command_line_in_one_line(
     assert not (tmp_path / "pwned").exists()
 
 
-@pytest.mark.parametrize("case", [DAMAGES[0], DAMAGES[7], DAMAGES[12]], ids=str)
+@pytest.mark.parametrize("case", named("flipped bit in state.json", "agent.pt of another task",
+                                       "buffer.bin of capacity 1e15"), ids=str)
 def test_a_resume_at_the_command_line_goes_on_from_the_newest_intact_checkpoint(
         tiny_run: Path, tmp_path: Path, case: Damage, capsys: pytest.CaptureFixture[str]) -> None:
     run = tmp_path / "run"

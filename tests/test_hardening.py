@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from damage import DAMAGES, Damage, read_manifest, resign, rewrite_buffer_header, tree_hash, write_manifest
+from damage import DAMAGES, Damage, named, read_manifest, resign, rewrite_buffer_header, tree_hash, write_manifest
 from pe_ddpg import CheckpointError, Config, PrioritizedReplayBuffer, load_agent, preset, train
 from pe_ddpg.agent import Agent
 from pe_ddpg.buffers import make_buffer
@@ -27,6 +27,7 @@ from pe_ddpg.checkpoint import (
     read_newest_intact,
     write_checkpoint,
 )
+from pe_ddpg.envs import task_sizes
 from processes import child_process
 
 
@@ -169,15 +170,16 @@ def test_a_damaged_checkpoint_is_refused_in_one_line_and_skipped_by_every_reader
     case.damage(newest)
     before = tree_hash(run)
     with pytest.raises(CheckpointError) as refused:
-        read_checkpoint(newest, sizes=(3, 1))
+        read_checkpoint(newest, sizes=task_sizes)
     text = str(refused.value)
     assert text.startswith(f"{newest}: ") and case.message in text, text
     assert text.isprintable() and "weights_only" not in text and "Traceback" not in text
     # The resume's reader (the single-process loop's and the distributed driver's) falls back.
-    found = read_newest_intact(run / "checkpoints", partial(read_checkpoint, sizes=(3, 1)))
+    found = read_newest_intact(run / "checkpoints", partial(read_checkpoint, sizes=task_sizes))
     assert found is not None and found.path == older and found.episodes_done == 2
-    [warning] = _warnings(caplog)
-    assert warning == f"skipped checkpoint episode-000004: {text.removeprefix(f'{newest}: ')}; using episode-000002"
+    [warning] = _warnings(caplog)  # the same line as the refusal (but for the memory free, where that is said)
+    assert warning.startswith(f"skipped checkpoint episode-000004: {case.message}")
+    assert warning.endswith("; using episode-000002") and warning.isprintable()
     # So do evaluate's and export's (load_agent), and the study's look at the newest header where state.json is bad.
     caplog.clear()
     agent, _ = load_agent(run)
@@ -189,7 +191,8 @@ def test_a_damaged_checkpoint_is_refused_in_one_line_and_skipped_by_every_reader
     assert not (run.parent / "pwned").exists()
 
 
-@pytest.mark.parametrize("case", [DAMAGES[0], DAMAGES[6], DAMAGES[11]], ids=str)
+@pytest.mark.parametrize("case", named("flipped bit in state.json", "agent.pt of other shapes",
+                                       "buffer.bin of capacity 1e15"), ids=str)
 def test_a_resume_past_a_damaged_checkpoint_redoes_its_episodes(run: Path, case: Damage,
                                                                 caplog: pytest.LogCaptureFixture) -> None:
     first_time = _rows(run)
@@ -208,7 +211,7 @@ def test_a_resume_past_a_damaged_checkpoint_redoes_its_episodes(run: Path, case:
 
 def test_a_checkpoint_refused_everywhere_is_refused_in_one_line_and_nothing_changes(run: Path) -> None:
     for path in (run / "checkpoints").iterdir():
-        DAMAGES[3].damage(path)
+        named("state.json nested 100,000 deep")[0].damage(path)
     before = tree_hash(run)
     with pytest.raises(CheckpointError, match=r"no intact checkpoint in .*: episode-000004: state\.json is not one "
                        r"pe_ddpg wrote \(nested too deeply\); episode-000002: "):
@@ -223,7 +226,7 @@ def test_a_checkpoint_of_format_1_still_resumes_and_is_checked_but_for_its_own_c
     shutil.copytree(Path(__file__).parent / "data" / "run-format1", run)
     old = run / "checkpoints" / "episode-000002"
     assert "sha256" not in read_manifest(old) and read_manifest(old)["format"] == 1
-    assert read_checkpoint(old, sizes=(3, 1)).episodes_done == 2
+    assert read_checkpoint(old, sizes=task_sizes).episodes_done == 2
     config = Config.from_dict(json.loads((run / "config.json").read_text()))
     first_two = _rows(run)
     resumed = train(config.replace(episodes=3), out=run, progress=False, resume=True)
@@ -249,7 +252,8 @@ def test_a_new_checkpoint_has_a_checksum_that_covers_its_metadata(run: Path) -> 
             read_checkpoint(newest)
 
 
-@pytest.mark.parametrize("case", [DAMAGES[0], DAMAGES[10], DAMAGES[11]], ids=str)
+@pytest.mark.parametrize("case", named("flipped bit in state.json", "crafted pickle as agent.pt",
+                                       "buffer.bin of capacity 1e15"), ids=str)
 def test_a_distributed_checkpoint_with_a_damaged_file_is_skipped(tmp_path: Path, case: Damage,
                                                                  caplog: pytest.LogCaptureFixture) -> None:
     """The distributed driver's checkpoints (one buffer per shard, the actors' RNG states) read as it resumes them,
@@ -267,7 +271,7 @@ def test_a_distributed_checkpoint_with_a_damaged_file_is_skipped(tmp_path: Path,
                                      "actors": [actor, None]},
                          counters={"updates": 5, "samples": 7, "inserts": 9, "lost": 0})
     newest = tmp_path / "episode-000004"
-    if case.damage is DAMAGES[11].damage:  # the capacity of shard 1's buffer
+    if case.name == "buffer.bin of capacity 1e15":  # shard 1's buffer, then
         rewrite_buffer_header(newest / "buffer-shard01.bin",
                               lambda header: json.dumps({**header, "arguments": {
                                   **header["arguments"], "capacity": 10**15}}).encode())
@@ -277,7 +281,7 @@ def test_a_distributed_checkpoint_with_a_damaged_file_is_skipped(tmp_path: Path,
         case.damage(newest)
         message = case.message
     before = tree_hash(tmp_path)
-    found = read_newest_intact(tmp_path, partial(read_checkpoint, sizes=(3, 1)))
+    found = read_newest_intact(tmp_path, partial(read_checkpoint, sizes=task_sizes))
     assert found is not None and found.episodes_done == 2 and len(found.buffers) == 2
     assert found.rng_states["actors"][1] is None and found.counters["inserts"] == 9
     [warning] = _warnings(caplog)

@@ -204,16 +204,17 @@ def read_newest_intact(folder: Path, read: Callable[[Path], _Read]) -> _Read | N
     return None
 
 
-def read_checkpoint(path: Path, *, sizes: tuple[int, int] | None = None) -> Checkpoint:
+def read_checkpoint(path: Path, *, sizes: Callable[[Config], tuple[int, int] | None] | None = None) -> Checkpoint:
     """Read and verify a checkpoint folder; CheckpointError says, on one line, what is wrong with a bad one.
 
-    sizes: the observation and action sizes of the task that will continue from it, which its agent and buffers
-    must have (None: whatever they agree on).
+    sizes: the observation and action sizes of the task a config names (such as :func:`pe_ddpg.envs.task_sizes`),
+    which the checkpoint's agent and buffers must have for its config's task; None from it, or no ``sizes``,
+    leaves them to agree with each other only.
     """
     manifest, config = _manifest(path)
     _verify_files(path, manifest, list(manifest["files"]))
     tensors = _read_tensors(path)
-    obs_dim, act_dim = _check_agent(path, config, tensors["agent"], sizes)
+    obs_dim, act_dim = _check_agent(path, config, tensors["agent"], None if sizes is None else sizes(config))
     try:
         buffers = [load_buffer(path / name) for name in _buffer_files(manifest)]
     except BufferFileError as error:  # named as the checkpoint's other files are: "<checkpoint>: buffer.bin: ..."
@@ -233,12 +234,11 @@ def _buffer_files(manifest: dict[str, Any]) -> list[str]:
     return ["buffer.bin"] if "buffer.bin" in names else sorted(names - {"agent.pt"})
 
 
-def read_agent_state(path: Path, *, sizes: Callable[[Config], tuple[int, int]] | None = None,
+def read_agent_state(path: Path, *, sizes: Callable[[Config], tuple[int, int] | None] | None = None,
                      ) -> tuple[Config, dict[str, Any]]:
     """The config and agent state of a checkpoint, or of a run folder's newest intact one, without the buffer.
 
-    sizes: the observation and action sizes of a checkpoint's task, from its config, which its agent must have
-    (None: not checked).
+    sizes: as for :func:`read_checkpoint`.
     """
     if (path / "state.json").is_file():
         return _read_agent_state(path, sizes)
@@ -263,7 +263,7 @@ def set_aside_after(folder: Path, episodes_done: int) -> None:
             path.rename(aside)
 
 
-def _read_agent_state(path: Path, sizes: Callable[[Config], tuple[int, int]] | None,
+def _read_agent_state(path: Path, sizes: Callable[[Config], tuple[int, int] | None] | None,
                       ) -> tuple[Config, dict[str, Any]]:
     manifest, config = _manifest(path)
     _verify_files(path, manifest, ["agent.pt"])
@@ -419,6 +419,10 @@ def _read_tensors(path: Path) -> dict[str, Any]:
             or rng.dtype != torch.uint8 or rng.shape != torch.get_rng_state().shape):
         raise CheckpointError(f"{path}: agent.pt is not a checkpoint pe_ddpg wrote (it does not hold an agent's state "
                               "and torch's RNG state)")
+    try:
+        torch.Generator().set_state(rng)
+    except RuntimeError:
+        raise CheckpointError(f"{path}: agent.pt's torch RNG state is not one torch can take") from None
     return tensors
 
 

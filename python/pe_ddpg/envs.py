@@ -11,7 +11,7 @@ from gymnasium.wrappers import FlattenObservation, RescaleAction
 from .config import Config, ConfigError
 from .realtime import task_with_period
 
-__all__ = ["episode_step_limit", "flat_sizes", "make_env", "task_spaces"]
+__all__ = ["episode_step_limit", "flat_sizes", "make_env", "task_sizes", "task_spaces"]
 
 
 def make_env(config: Config, *, render_mode: str | None = None) -> gym.Env:
@@ -76,3 +76,16 @@ def episode_step_limit(env: gym.Env, config: Config) -> int:
 def flat_sizes(env: gym.Env) -> tuple[int, int]:
     """The number of floats in an observation and in an action (the networks and buffers see them flat)."""
     return int(np.prod(env.observation_space.shape or ())), int(np.prod(env.action_space.shape or ()))
+
+
+def task_sizes(config: Config) -> tuple[int, int] | None:
+    """:func:`flat_sizes` of config's task, or None where it cannot be made on this machine (an unknown id, a
+    missing extra): what a checkpoint's networks must take and give to act in the task its config names."""
+    try:
+        env = make_env(config)
+    except ConfigError:
+        return None
+    try:
+        return flat_sizes(env)
+    finally:
+        env.close()

@@ -17,7 +17,7 @@ from ._files import atomic_write
 from .agent import Agent, torch_settings
 from .checkpoint import read_agent_state
 from .config import Config, ConfigError
-from .envs import flat_sizes, make_env
+from .envs import make_env, task_sizes
 from .run_folder import RunFolder
 
 __all__ = ["VIDEO_SUFFIXES", "Evaluation", "PeriodicEvaluation", "Recording", "evaluate", "load_agent", "record_video"]
@@ -43,21 +43,12 @@ def load_agent(path: str | os.PathLike[str]) -> tuple[Agent, Config]:
 
     The agent is on the CPU, whatever device trained it: acting one observation at a time is fastest there.
     """
-    config, state = read_agent_state(Path(path), sizes=_task_sizes)
+    config, state = read_agent_state(Path(path), sizes=task_sizes)
     hyperparameters = state["hyperparameters"]
     agent = Agent.from_config(config.replace(device="cpu"), int(hyperparameters["obs_dim"]),
                               int(hyperparameters["act_dim"]))
     agent.load_state_dict(state)
     return agent, config
-
-
-def _task_sizes(config: Config) -> tuple[int, int]:
-    """The observation and action sizes of config's task, which a checkpoint's agent must have to act in it."""
-    env = make_env(config)
-    try:
-        return flat_sizes(env)
-    finally:
-        env.close()
 
 
 def evaluate(agent: Agent, config: Config, episodes: int = 10, seed: int = 0) -> Evaluation:

@@ -28,7 +28,7 @@ from .agent import Agent
 from .buffers import make_buffer
 from .checkpoint import read_checkpoint, read_newest_intact, write_checkpoint
 from .config import Config
-from .envs import episode_step_limit, flat_sizes, make_env
+from .envs import episode_step_limit, flat_sizes, make_env, task_sizes
 from .evaluate import PeriodicEvaluation
 from .learner import make_learner, realtime_metrics, realtime_record
 from .noise import ExplorationNoise
@@ -64,7 +64,7 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
         episodes_done = total_steps = 0
 
         path = Path(out) if out is not None else default_run_path(config)
-        checkpoint = read_newest_intact(path / "checkpoints", partial(read_checkpoint, sizes=(obs_dim, act_dim))
+        checkpoint = read_newest_intact(path / "checkpoints", partial(read_checkpoint, sizes=task_sizes)
                                         ) if resume else None
         if resume:
             require_resumable(path, config, checkpoint)

@@ -31,7 +31,7 @@ from ..agent import Agent
 from ..buffers import load_buffer, make_buffer
 from ..checkpoint import Checkpoint, CheckpointError, read_checkpoint, read_newest_intact, shard_file, write_checkpoint
 from ..config import Config, ConfigError
-from ..envs import episode_step_limit, flat_sizes, make_env
+from ..envs import episode_step_limit, flat_sizes, make_env, task_sizes
 from ..evaluate import PeriodicEvaluation
 from ..progress import RunProgress, progress_style
 from ..run_folder import EpisodeCallback, RunFolder, TrainResult, default_run_path, require_resumable
@@ -70,7 +70,7 @@ def train_distributed(config: Config, *, out: str | Path | None, resume: bool, p
     torch.manual_seed(config.seed)  # torch's threads and subnormal flushing are set by pe_ddpg.train
     agent = Agent.from_config(config, obs_dim, act_dim)
     path = Path(out) if out is not None else default_run_path(config)
-    checkpoint = read_newest_intact(path / "checkpoints", partial(read_checkpoint, sizes=(obs_dim, act_dim))
+    checkpoint = read_newest_intact(path / "checkpoints", partial(read_checkpoint, sizes=task_sizes)
                                     ) if resume else None
     if resume:
         require_resumable(path, config, checkpoint)
