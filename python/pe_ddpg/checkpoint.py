@@ -294,7 +294,7 @@ def _manifest(path: Path) -> tuple[dict[str, Any], Config]:
         manifest = json.loads(file.read_bytes())
         if not isinstance(manifest, dict):
             raise _FieldError(f"it holds a {type(manifest).__name__}, not a mapping")
-        if manifest.get("format") not in _READABLE_FORMATS:
+        if type(manifest.get("format")) is not int or manifest["format"] not in _READABLE_FORMATS:
             raise CheckpointError(f"{path}: checkpoint format {one_line(repr(manifest.get('format')))}, expected "
                                   f"one of {', '.join(map(str, _READABLE_FORMATS))}")
         if manifest["format"] != 1 and manifest.get("sha256") != _digest_of(manifest):
@@ -357,7 +357,7 @@ def _mapping(value: Any, where: str) -> None:
 
 
 def _format(value: Any, where: str) -> None:
-    if value not in _READABLE_FORMATS:
+    if type(value) is not int or value not in _READABLE_FORMATS:
         raise _FieldError(f"{where} is {one_line(repr(value), 60)}")
 
 
@@ -441,10 +441,14 @@ def _check_agent(path: Path, config: Config, state: dict[str, Any], sizes: tuple
         raise CheckpointError(f"{path}: agent.pt's networks take {obs_dim} observations and give {act_dim} "
                               f"actions; {config.env_id} has {sizes[0]} and {sizes[1]}")
     # Built without memory first: the networks config describes could be far larger than those in the file.
-    with torch.device("meta"):
-        shapes = {"actor": Actor(obs_dim, act_dim, config.hidden_sizes, config.final_layer_init),
-                  "critic": Critic(obs_dim, act_dim, config.hidden_sizes, config.critic_action_layer,
-                                   config.final_layer_init)}
+    try:
+        with torch.device("meta"):
+            shapes = {"actor": Actor(obs_dim, act_dim, config.hidden_sizes, config.final_layer_init),
+                      "critic": Critic(obs_dim, act_dim, config.hidden_sizes, config.critic_action_layer,
+                                       config.final_layer_init)}
+    except (TypeError, ValueError, RuntimeError, OverflowError) as error:
+        raise CheckpointError(f"{path}: its config's networks cannot be made ({type(error).__name__}: "
+                              f"{one_line(str(error).splitlines()[0] if str(error) else '', 200)})") from None
     for name, network in shapes.items():
         expected = {key: tuple(value.shape) for key, value in network.state_dict().items()}
         saved = state.get(name)
