@@ -8,6 +8,7 @@ needs its own driver process, is in test_distributed_cli.py.
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import os
 import signal
@@ -20,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from damage import resign, rewrite_buffer_header
 from pe_ddpg import PrioritizedReplayBuffer, load_buffer, preset, train
 from pe_ddpg.checkpoint import latest_checkpoint, read_checkpoint
 from pe_ddpg.config import Config
@@ -386,6 +388,29 @@ def test_resume_brings_back_every_stored_transition(tmp_path: Path) -> None:
     assert final.counters["updates"] > first.counters["updates"]
     assert [int(r["episode"]) for r in rows(tmp_path / "run")] == list(range(1, 11))
     assert len(load_buffer(final.path / "buffer-shard00.bin")) == len(final.buffers[0])
+
+
+@pytest.mark.slow
+def test_a_resume_past_a_damaged_checkpoint_goes_on_from_the_one_before(tmp_path: Path,
+                                                                        caplog: pytest.LogCaptureFixture) -> None:
+    config = preset("default", **FAST, episodes=6)
+    train(config, out=tmp_path / "run", progress=False, stop_after=4)
+    newest = tmp_path / "run" / "checkpoints" / "episode-000004"
+    older = read_checkpoint(tmp_path / "run" / "checkpoints" / "episode-000002")
+    rewrite_buffer_header(newest / "buffer-shard01.bin", lambda header: json.dumps(
+        {**header, "arguments": {**header["arguments"], "capacity": 10**15}}).encode())
+    resign(newest)
+    result = train(config, out=tmp_path / "run", progress=False, resume=True)
+    [warning] = [record.getMessage() for record in caplog.records if record.name == "pe_ddpg"
+                 and record.getMessage().startswith("skipped checkpoint")]
+    assert warning.startswith("skipped checkpoint episode-000004: buffer-shard01.bin: describes a buffer this "
+                              "machine cannot hold") and warning.endswith("; using episode-000002")
+    # Episodes 3 and 4 were done again from episode 2's checkpoint, and the books still balance.
+    assert [int(r["episode"]) for r in rows(tmp_path / "run")] == list(range(1, 7))
+    assert result.metrics["inserts"] > older.counters["inserts"]
+    assert result.metrics["inserts"] == result.metrics["stored"] + result.metrics["overwritten"] + \
+        result.metrics["lost"]
+    assert read_checkpoint(tmp_path / "run" / "checkpoints" / "episode-000006").episodes_done == 6
 
 
 # ---------------------------------------------------------------- joining a cluster
