@@ -205,7 +205,11 @@ AnyBuffer = PrioritizedReplayBuffer | RankPrioritizedReplayBuffer | ReplayBuffer
 
 
 def load_buffer(path: str | os.PathLike[str]) -> AnyBuffer:
-    """Read a buffer file written by any buffer's save(), whichever kind it holds."""
+    """Read a buffer file written by any buffer's save(), whichever kind it holds.
+
+    Raises BufferFileError, naming the file, when it is truncated or corrupt, or when its header describes what no
+    save() writes (a capacity this machine cannot hold, nesting too deep to parse, an unknown dtype or shape).
+    """
     buffer: AnyBuffer = _load(path, None)
     return buffer
 
