@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import gymnasium as gym
@@ -28,7 +29,7 @@ from .agent import Agent
 from .buffers import make_buffer
 from .checkpoint import read_checkpoint, read_newest_intact, write_checkpoint
 from .config import Config
-from .envs import episode_step_limit, flat_sizes, make_env
+from .envs import episode_step_limit, flat_sizes, make_env, task_sizes
 from .evaluate import PeriodicEvaluation
 from .loop_learner import make_learner
 from .noise import ExplorationNoise
@@ -65,7 +66,8 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
         episodes_done = total_steps = 0
 
         path = Path(out) if out is not None else default_run_path(config)
-        checkpoint = read_newest_intact(path / "checkpoints", read_checkpoint) if resume else None
+        checkpoint = read_newest_intact(path / "checkpoints", partial(read_checkpoint, sizes=task_sizes)
+                                        ) if resume else None
         if resume:
             require_resumable(path, config, checkpoint)
         if checkpoint is not None:
