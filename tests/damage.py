@@ -16,7 +16,7 @@ import torch
 from pe_ddpg import Config
 from pe_ddpg.agent import Agent
 
-_PREAMBLE = struct.Struct("<8sII")  # docs/buffer-format.md: magic, format version, header length
+_PREAMBLE = struct.Struct("<8sII")  # docs/design/buffer-format.md: magic, format version, header length
 DEEP = "[" * 100_000 + "]" * 100_000
 
 

@@ -244,7 +244,7 @@ def test_a_new_checkpoint_has_a_checksum_that_covers_its_metadata(run: Path) -> 
     newest = run / "checkpoints" / "episode-000004"
     manifest = read_manifest(newest)
     assert manifest["format"] == 2
-    write_manifest(newest, manifest)  # recomputed the way docs/hardening.md describes: the same
+    write_manifest(newest, manifest)  # recomputed the way docs/design/hardening.md describes: the same
     assert read_manifest(newest)["sha256"] == manifest["sha256"]
     for key, value in [("episodes_done", 3), ("total_steps", 1), ("counters", {"updates": 1})]:
         (newest / "state.json").write_text(json.dumps({**manifest, key: value}))

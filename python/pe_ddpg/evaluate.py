@@ -42,7 +42,7 @@ def load_agent(path: str | os.PathLike[str]) -> tuple[Agent, Config]:
     """The agent and config of a checkpoint folder, or of a run folder's newest intact checkpoint.
 
     A checkpoint is intact when its files match their checksums and its agent is the one its config makes for its
-    task (docs/hardening.md); a run folder's damaged newer ones are skipped with a warning on the ``pe_ddpg``
+    task (docs/design/hardening.md); a run folder's damaged newer ones are skipped with a warning on the ``pe_ddpg``
     logger, and CheckpointError says why when none is intact. The agent is on the CPU, whatever device trained
     it: acting one observation at a time is fastest there.
     """
