@@ -253,14 +253,14 @@ def test_a_resume_past_a_corrupt_checkpoint_keeps_intact_ones_in_rotation(
     # Until a checkpoint at or after its episode exists, the corrupt one is kept aside, out of the rotation.
     _corrupt(run / "checkpoints" / "episode-000004" / "agent.pt")
 
-    def stop_before_the_next_checkpoint(record: dict[str, float]) -> None:
-        raise KeyboardInterrupt
+    def interrupt_after_one(record: dict[str, float]) -> None:
+        raise KeyboardInterrupt  # the run ends with a checkpoint of episode 3, before the corrupt one's episode
 
     config = preset("thesis", episodes=6, max_episode_steps=20, hidden_sizes=(8, 8), learning_starts=5)
     with pytest.raises(KeyboardInterrupt):
-        train(config, out=run, resume=True, progress=False, on_episode=stop_before_the_next_checkpoint)
+        train(config, out=run, resume=True, progress=False, on_episode=interrupt_after_one)
     assert sorted(path.name for path in (run / "checkpoints").iterdir()) == \
-        ["episode-000002", "skipped-episode-000004"]
+        ["episode-000002", "episode-000003", "skipped-episode-000004"]
     assert read_checkpoint(run / "checkpoints" / "episode-000002").episodes_done == 2
 
 

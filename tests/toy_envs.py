@@ -111,3 +111,24 @@ class Broken(Target):
 gym.register("PeDdpgTest/Broken-v0", entry_point=Broken, max_episode_steps=50)
 gym.register("PeDdpgTest/Killed-v0", entry_point=Broken, max_episode_steps=50, kwargs={"killed": True})
 
+
+
+class Interrupting(Target):
+    """Target that signals its own process at the environment steps listed in PE_DDPG_TEST_SIGNALS, counted over
+    the instance's life (``60:SIGTERM,61:SIGINT``): an interrupt that comes in the middle of an episode, at a step
+    known beforehand. Without the variable, Target."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._steps = 0
+        self._signals = {int(step): getattr(signal, name) for step, name in
+                         (item.split(":") for item in os.environ.get("PE_DDPG_TEST_SIGNALS", "").split(",") if item)}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        self._steps += 1
+        if self._steps in self._signals:
+            os.kill(os.getpid(), self._signals[self._steps])
+        return super().step(action)
+
+
+gym.register("PeDdpgTest/Interrupting-v0", entry_point=Interrupting, max_episode_steps=25)

@@ -33,7 +33,8 @@ RealtimeLearner = Literal["async", "sequential"]
 
 
 # Settings that change what a run writes, not what it computes.
-OUTPUT_SETTINGS = ("checkpoint_every", "keep_checkpoints", "tensorboard", "eval_every", "eval_episodes")
+OUTPUT_SETTINGS = ("checkpoint_every", "checkpoint_seconds", "keep_checkpoints", "interrupt_grace", "tensorboard",
+                   "eval_every", "eval_episodes")
 # Settings that only prioritized replay reads. (beta_start is not one: the beta
 # schedule is recorded in episodes.csv, whichever the replay.)
 PRIORITIZATION_SETTINGS = ("prioritization", "alpha", "priority_eps", "weight_normalization")
@@ -181,6 +182,16 @@ class Config:
     checkpoint_every: int = 10
     """Episodes between checkpoints (a checkpoint is also written when the run ends or is stopped)."""
 
+    checkpoint_seconds: float | None = None
+    """Also a checkpoint at the first episode end this many seconds of wall time after the last one, for runs whose
+    episodes are long or whose checkpoint_every episodes take hours; None: by checkpoint_every alone."""
+
+    interrupt_grace: float = 20.0
+    """Seconds a run interrupted by SIGINT or SIGTERM may take to finish the episode in progress before its
+    checkpoint (pe_ddpg.lifecycle); an episode not over by then is cut short and played again on resume. With the
+    checkpoint's writing, the default fits in Slurm's 30 s between SIGTERM and SIGKILL (docs/runs.md); 0 cuts the
+    episode at once."""
+
     keep_checkpoints: int = 2
     """Checkpoints kept in the run folder; older ones are deleted."""
 
@@ -276,9 +287,11 @@ class Config:
         for name in ("episodes", "batch_size", "buffer_size", "replay_period", "torch_threads",
                      "checkpoint_every", "keep_checkpoints", "policy_delay", "n_step", "eval_episodes"):
             _check_positive(name, getattr(self, name))
-        for name in ("max_episode_steps", "steps", "eval_every"):
+        for name in ("max_episode_steps", "steps", "eval_every", "checkpoint_seconds"):
             if getattr(self, name) is not None:
                 _check_positive(name, getattr(self, name))
+        if not (math.isfinite(self.interrupt_grace) and self.interrupt_grace >= 0.0):
+            raise ConfigError(f"interrupt_grace must be a finite number of seconds >= 0, got {self.interrupt_grace!r}")
         if len(self.hidden_sizes) != 2:
             raise ConfigError(f"hidden_sizes needs two layer sizes, got {self.hidden_sizes!r}")
         for size in self.hidden_sizes:

@@ -15,9 +15,7 @@ it hands each step to differs.
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -25,29 +23,25 @@ import torch
 
 from .agent import Agent
 from .buffers import make_buffer
-from .checkpoint import read_checkpoint, read_newest_intact, write_checkpoint
 from .config import Config
 from .envs import episode_step_limit, flat_sizes, make_env
-from .evaluate import PeriodicEvaluation
 from .learner import make_learner, realtime_metrics, realtime_record
+from .lifecycle import RunLifecycle, Snapshot
 from .noise import ExplorationNoise
 from .nstep import NStepReturns
-from .progress import RunProgress, progress_style
 from .realtime import RealTime
-from .run_folder import EpisodeCallback, RunFolder, TrainResult, default_run_path, require_resumable
+from .run_folder import TrainResult
 from .stats import BetaSchedule, episode_record
 
 __all__ = ["train_in_process"]
 
 
-def train_in_process(config: Config, *, out: str | Path | None, resume: bool, progress: bool | None,
-                      stop_after: int | None, on_episode: EpisodeCallback | None) -> TrainResult:
-    """pe_ddpg.train's single-process loop (see :func:`pe_ddpg.train` for the arguments)."""
+def train_in_process(config: Config, life: RunLifecycle) -> TrainResult:
+    """pe_ddpg.train's single-process loop: Algorithm 1, its run's life kept by ``life``."""
     env: gym.Env = make_env(config)
-    evaluation: PeriodicEvaluation | None = None
     try:
-        # Everything that can refuse (environment, networks, buffer, checkpoint)
-        # is made before the run folder is written, so a refusal leaves nothing behind.
+        # Everything that can refuse (environment, networks, buffer) is made before the run folder is written,
+        # so a refusal leaves nothing behind.
         steps_per_episode = episode_step_limit(env, config)
         obs_dim, act_dim = flat_sizes(env)
 
@@ -60,12 +54,7 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
         random_actions = np.random.default_rng(action_seed)
         returns = NStepReturns(config.n_step, config.gamma)
         env.reset(seed=int(env_seed))  # seeds the environment's own RNG; every episode below resets from it
-        episodes_done = total_steps = 0
-
-        path = Path(out) if out is not None else default_run_path(config)
-        checkpoint = read_newest_intact(path / "checkpoints", read_checkpoint) if resume else None
-        if resume:
-            require_resumable(path, config, checkpoint)
+        checkpoint = life.checkpoint
         if checkpoint is not None:
             agent.load_state_dict(checkpoint.agent_state)
             buffer = checkpoint.buffer
@@ -73,46 +62,31 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
             noise.load_state_dict(checkpoint.rng_states["noise"])
             random_actions.bit_generator.state = checkpoint.rng_states["random_actions"]
             env.unwrapped.np_random.bit_generator.state = checkpoint.rng_states["env"]
-            episodes_done, total_steps = checkpoint.episodes_done, checkpoint.total_steps
         if config.realtime is not None:
             env = RealTime(env, config.realtime)
-        # On resume, episodes after the checkpoint (or all, without one) are done again.
-        run = RunFolder.create(path, config, resume=resume, episodes_done=episodes_done)
-        try:
-            evaluation = PeriodicEvaluation(config, run) if config.eval_every is not None else None
-        except BaseException:
-            run.discard()
-            raise
     except BaseException:
         env.close()
         raise
+    total_steps = life.total_steps
 
-    def save_checkpoint() -> None:
-        write_checkpoint(run.checkpoints, config=config, episodes_done=episodes_done, total_steps=total_steps,
-                         agent_state=agent.state_dict(), buffer=buffer, keep=config.keep_checkpoints,
-                         rng_states={"noise": noise.state_dict(),
-                                     "random_actions": random_actions.bit_generator.state,
-                                     "env": env.unwrapped.np_random.bit_generator.state})
+    def snapshot(final: bool) -> Snapshot:
+        return Snapshot(total_steps, agent.state_dict(), buffer,
+                        {"noise": noise.state_dict(), "random_actions": random_actions.bit_generator.state,
+                         "env": env.unwrapped.np_random.bit_generator.state})
 
     beta_at = BetaSchedule.of_run(config, steps_per_episode)
-    display = RunProgress(config.episodes if config.steps is None else None, config.steps, progress_style(progress))
-    episode_budget = config.episodes if config.steps is None else sys.maxsize
-    stop_at = episode_budget if stop_after is None else min(episode_budget, episodes_done + stop_after)
-    first_episode = episodes_done
-
-    def steps_spent() -> bool:
-        return config.steps is not None and total_steps >= config.steps
-
     learner = make_learner(config, agent, buffer, beta_at)
     try:
-        with learner.running():
-            while episodes_done < stop_at and not steps_spent():
+        with life.open(), life.collecting(act=learner.act, paused=learner.paused, snapshot=snapshot), \
+                learner.running():
+            while life.going():
                 started = time.perf_counter()
                 episode_return, episode_steps = 0.0, 0
                 steps_before = env.timing.steps if isinstance(env, RealTime) else 0
                 obs, _ = env.reset()
                 noise.reset()
                 for step in range(steps_per_episode):
+                    life.check_interrupt(episode_steps)
                     if total_steps < config.random_steps:
                         action = random_actions.uniform(-1.0, 1.0, act_dim).astype(np.float32)
                     else:
@@ -121,7 +95,8 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
                     total_steps += 1
                     episode_return += float(reward)
                     episode_steps += 1
-                    ends = bool(terminated or truncated or steps_spent() or step == steps_per_episode - 1)
+                    ends = bool(terminated or truncated or life.budget_spent(total_steps)
+                                or step == steps_per_episode - 1)
                     for transition in returns.step(obs, action, float(reward), next_obs,
                                                    terminated=bool(terminated), episode_ends=ends):
                         buffer.add(*transition)
@@ -130,34 +105,14 @@ def train_in_process(config: Config, *, out: str | Path | None, resume: bool, pr
                     if ends:
                         break
 
-                episodes_done += 1
                 seconds = time.perf_counter() - started
                 stats = learner.take_stats()
-                record = episode_record(episodes_done, episode_return, episode_steps, total_steps, seconds, stats)
+                record = episode_record(life.episodes_done + 1, episode_return, episode_steps, total_steps, seconds,
+                                        stats)
                 if isinstance(env, RealTime):
                     record.update(realtime_record(env.timing.summary(since=steps_before), stats.updates / seconds))
-                run.append_episode(record)
-                display.show(record, run.returns)
-                if on_episode is not None and on_episode(record) is False:
-                    stop_at = episodes_done
-                ending = episodes_done == episode_budget or steps_spent()
-                evaluating = evaluation is not None and evaluation.due(total_steps, ending=ending)
-                checkpointing = episodes_done % config.checkpoint_every == 0 or episodes_done == stop_at or ending
-                if evaluating or checkpointing:
-                    with learner.paused():  # one policy for the whole evaluation; a consistent checkpoint
-                        if evaluation is not None and evaluating:
-                            evaluation.run(learner.act, episodes_done, total_steps)
-                        if checkpointing:
-                            save_checkpoint()
-    except BaseException:
-        if episodes_done == first_episode:
-            run.discard()  # a run that failed before its first episode leaves no folder behind
-        raise
+                life.episode_ended(record)  # records it; evaluates and checkpoints when due
     finally:
-        display.close()
         env.close()
-        if evaluation is not None:
-            evaluation.close()
-        run.close()
     metrics = realtime_metrics(env.timing.summary(), learner) if isinstance(env, RealTime) else {}
-    return TrainResult(run_dir=run.path, config=config, agent=agent, episodes=run.read_episodes(), metrics=metrics)
+    return life.result(agent, metrics)

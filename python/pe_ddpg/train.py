@@ -11,6 +11,7 @@ from pathlib import Path
 
 from .agent import torch_settings
 from .config import Config
+from .lifecycle import RunLifecycle
 from .loop import train_in_process
 from .run_folder import EpisodeCallback, TrainResult
 
@@ -41,5 +42,5 @@ def train(config: Config | None = None, *, out: str | Path | None = None, resume
 
             return train_distributed(config, out=out, resume=resume, progress=progress, stop_after=stop_after,
                                      on_episode=on_episode)
-        return train_in_process(config, out=out, resume=resume, progress=progress, stop_after=stop_after,
-                                 on_episode=on_episode)
+        return train_in_process(config, RunLifecycle(config, out=out, resume=resume, progress=progress,
+                                                     stop_after=stop_after, on_episode=on_episode))

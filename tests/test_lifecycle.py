@@ -1,0 +1,167 @@
+"""A run's life in every mode: an interrupt in the middle of an episode ends with a checkpoint of every finished
+episode, and the run resumes from it as if it had not stopped."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import logging
+import re
+import signal
+import sys
+import types
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+from pe_ddpg import Config, preset, train
+from pe_ddpg.checkpoint import latest_checkpoint, read_checkpoint
+
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="sends itself SIGTERM")
+
+sys.path.insert(0, str(Path(__file__).parent))
+import toy_envs  # noqa: E402,F401  (registers the tasks)
+
+# 25-step episodes of a task that signals its own process at the steps PE_DDPG_TEST_SIGNALS names: step 60 is in
+# the middle of episode 3 (steps 51 to 75).
+TASK = {"env_id": "PeDdpgTest/Interrupting-v0", "max_episode_steps": 25, "hidden_sizes": (8, 8), "batch_size": 16,
+        "random_steps": 20, "learning_starts": 20, "checkpoint_every": 2, "episodes": 5}
+
+
+def rows(run: Path) -> list[dict[str, str]]:
+    with (run / "episodes.csv").open() as handle:
+        return list(csv.DictReader(handle))
+
+
+@contextlib.contextmanager
+def interrupts_raise() -> Iterator[list[int]]:
+    """SIGINT and SIGTERM raise KeyboardInterrupt in the block, as under the command line; the signals that reached
+    the handler, in order. The handlers before it are put back after."""
+    received: list[int] = []
+
+    def handler(number: int, frame: types.FrameType | None) -> None:
+        received.append(number)
+        raise KeyboardInterrupt
+
+    previous = {number: signal.signal(number, handler) for number in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield received
+    finally:
+        for number, handler_before in previous.items():
+            signal.signal(number, handler_before)
+
+
+def interrupted_run(config: Config, run: Path, signals: str, monkeypatch: pytest.MonkeyPatch,
+                    **options: object) -> list[int]:
+    """``config`` trained into ``run`` with the task signalling at ``signals``; the signals the caller's handler
+    received (the run ends with its KeyboardInterrupt)."""
+    monkeypatch.setenv("PE_DDPG_TEST_SIGNALS", signals)
+    with interrupts_raise() as received, pytest.raises(KeyboardInterrupt):
+        train(config, out=run, progress=False, **options)  # type: ignore[arg-type]
+    monkeypatch.delenv("PE_DDPG_TEST_SIGNALS")
+    return received
+
+
+def returns_and_steps(run: Path) -> list[tuple[str, str]]:
+    return [(row["return"], row["steps"]) for row in rows(run)]
+
+
+MODES: dict[str, Callable[[Config], Config]] = {
+    "single-process": lambda config: config,
+    "real-time": lambda config: config.replace(realtime=0.002),
+}
+
+
+@pytest.mark.parametrize("interrupt", ["SIGTERM", "SIGINT"])
+def test_an_interrupt_mid_episode_finishes_it_checkpoints_and_the_run_resumes_as_unbroken(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, interrupt: str) -> None:
+    config = preset("thesis", **TASK)
+    run = tmp_path / "run"
+    received = interrupted_run(config, run, f"60:{interrupt}", monkeypatch)
+    # The episode in progress was finished, then the checkpoint written, then the signal acted, once.
+    assert received == [getattr(signal, interrupt)]
+    assert len(rows(run)) == 3
+    saved = read_checkpoint(latest_checkpoint(run / "checkpoints"))  # type: ignore[arg-type]
+    assert (saved.episodes_done, saved.total_steps) == (3, 75)
+    assert len(train(config, out=run, resume=True, progress=False).episodes) == 5
+    train(config, out=tmp_path / "unbroken", progress=False)
+    assert returns_and_steps(run) == returns_and_steps(tmp_path / "unbroken")
+    assert [row["total_steps"] for row in rows(run)] == [str(25 * k) for k in range(1, 6)]
+
+
+def test_a_real_time_run_interrupted_mid_episode_resumes_with_every_episode_once(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    config = MODES["real-time"](preset("thesis", **TASK))
+    run = tmp_path / "run"
+    assert interrupted_run(config, run, "60:SIGTERM", monkeypatch) == [signal.SIGTERM]
+    assert len(rows(run)) == 3
+    assert read_checkpoint(latest_checkpoint(run / "checkpoints")).episodes_done == 3  # type: ignore[arg-type]
+    train(config, out=run, resume=True, progress=False)
+    table = rows(run)
+    assert [row["episode"] for row in table] == ["1", "2", "3", "4", "5"]
+    # Each episode's steps follow the one before's: none is recorded twice, none is missing.
+    totals = [int(row["total_steps"]) for row in table]
+    assert totals == [sum(int(row["steps"]) for row in table[:k + 1]) for k in range(5)]
+
+
+@pytest.mark.parametrize("mode", list(MODES))
+def test_an_episode_not_over_within_the_grace_is_cut_short_and_named(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, mode: str) -> None:
+    config = MODES[mode](preset("thesis", **TASK, interrupt_grace=0.0))
+    run = tmp_path / "run"
+    with caplog.at_level(logging.WARNING, logger="pe_ddpg"):
+        assert interrupted_run(config, run, "60:SIGTERM", monkeypatch) == [signal.SIGTERM]
+    [message] = caplog.messages
+    said = re.fullmatch(r"SIGTERM came during episode 3 and it was not over 0 s later \(interrupt_grace\): it is "
+                        r"not recorded, and a resumed run plays it again \((\d+) of its steps are in the replay\)",
+                        message)
+    assert said is not None, message
+    cut = int(said.group(1))
+    table = rows(run)
+    assert len(table) == 2
+    saved = read_checkpoint(latest_checkpoint(run / "checkpoints"))  # type: ignore[arg-type]
+    # The finished episodes, and everything learned since: the cut episode's steps are in the replay.
+    assert (saved.episodes_done, saved.total_steps) == (2, int(table[-1]["total_steps"]) + cut)
+    assert len(saved.buffer) == saved.total_steps
+    if mode == "single-process":
+        assert cut == 10  # the signal came in step 60, and the grace was over before step 61
+    train(config, out=run, resume=True, progress=False)
+    table = rows(run)
+    assert [row["episode"] for row in table] == ["1", "2", "3", "4", "5"]
+    assert int(table[2]["total_steps"]) == saved.total_steps + int(table[2]["steps"])
+
+
+def test_a_second_interrupt_acts_at_once_and_leaves_the_last_checkpoint(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    config = preset("thesis", **TASK, interrupt_grace=600.0)
+    run = tmp_path / "run"
+    received = interrupted_run(config, run, "60:SIGTERM,61:SIGTERM", monkeypatch)
+    assert received == [signal.SIGTERM]  # the second, at once: the first is held by the run until its checkpoint
+    assert len(rows(run)) == 2
+    # The newest checkpoint is the periodic one of episode 2, intact; the run resumes from it.
+    saved = read_checkpoint(latest_checkpoint(run / "checkpoints"))  # type: ignore[arg-type]
+    assert (saved.episodes_done, saved.total_steps) == (2, 50)
+    assert len(train(config, out=run, resume=True, progress=False).episodes) == 5
+
+
+def test_handlers_are_put_back_and_an_ignored_interrupt_stays_ignored(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PE_DDPG_TEST_SIGNALS", "30:SIGINT")
+    with interrupts_raise():
+        handler = signal.getsignal(signal.SIGTERM)
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            result = train(preset("thesis", **TASK), out=tmp_path / "run", progress=False)
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        finally:
+            signal.signal(signal.SIGINT, previous)
+        assert signal.getsignal(signal.SIGTERM) is handler
+    assert len(result.episodes) == 5
+
+
+@pytest.mark.parametrize(("seconds", "written"), [(None, [5]), (1e-6, [1, 2, 3, 4, 5])])
+def test_checkpoint_seconds_adds_a_checkpoint_by_wall_time(tmp_path: Path, seconds: float | None,
+                                                           written: list[int]) -> None:
+    config = preset("thesis", **{**TASK, "checkpoint_every": 100}, checkpoint_seconds=seconds, keep_checkpoints=10)
+    train(config, out=tmp_path / "run", progress=False)
+    assert sorted(int(path.name.split("-")[1]) for path in (tmp_path / "run" / "checkpoints").iterdir()) == written
