@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import json
 import logging
 import re
 import signal
+import subprocess
 import sys
+import time
 import types
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -16,6 +19,7 @@ from pathlib import Path
 import pytest
 from pe_ddpg import Config, preset, train
 from pe_ddpg.checkpoint import latest_checkpoint, read_checkpoint
+from processes import child_process
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="sends itself SIGTERM")
 
@@ -165,3 +169,68 @@ def test_checkpoint_seconds_adds_a_checkpoint_by_wall_time(tmp_path: Path, secon
     config = preset("thesis", **{**TASK, "checkpoint_every": 100}, checkpoint_seconds=seconds, keep_checkpoints=10)
     train(config, out=tmp_path / "run", progress=False)
     assert sorted(int(path.name.split("-")[1]) for path in (tmp_path / "run" / "checkpoints").iterdir()) == written
+
+
+# Slurm's default wait between SIGTERM and SIGKILL (KillWait): what an interrupted run's end must fit in.
+SLURM_KILL_WAIT = 30.0
+SETTINGS = ["--set", "max_episode_steps=100", "--set", "hidden_sizes=8,8", "--set", "random_steps=50",
+            "--set", "learning_starts=50", "--set", "batch_size=32", "--set", "checkpoint_every=1000", "--set",
+            "noise=ou", "--quiet"]
+
+
+def sigterm_mid_episode(command: list[str], run: Path, after: int) -> tuple[float, int, str]:
+    """``command`` run until ``run`` holds ``after`` episodes, then SIGTERM (in the next episode); the seconds from
+    the signal to the exit, the episodes recorded when the signal was sent, and standard error."""
+    with child_process(command, stderr=subprocess.PIPE) as child:
+        deadline = time.monotonic() + 120
+        while not (run / "episodes.csv").exists() or len(rows(run)) < after:
+            assert child.poll() is None and time.monotonic() < deadline, child.communicate()[1]
+            time.sleep(0.02)
+        recorded = len(rows(run))
+        sent = time.monotonic()
+        child.send_signal(signal.SIGTERM)
+        _, err = child.communicate(timeout=2 * SLURM_KILL_WAIT)
+        took = time.monotonic() - sent
+    assert child.returncode == 143, err
+    return took, recorded, err
+
+
+def test_sigterm_checkpoints_and_resume_alone_continues_with_the_runs_settings(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from pe_ddpg.cli import main
+
+    run = tmp_path / "run"
+    command = [sys.executable, "-m", "pe_ddpg", "train", "--preset", "thesis", "--episodes", "4", "--seed", "3",
+               "--out", str(run), *SETTINGS]
+    took, recorded, err = sigterm_mid_episode(command, run, after=1)
+    assert err == "pe-ddpg: terminated (a run continues from its last checkpoint with --resume)\n"
+    assert took < SLURM_KILL_WAIT
+    # Every finished episode, the one in progress when the signal came among them, is in the checkpoint.
+    saved = read_checkpoint(latest_checkpoint(run / "checkpoints"))  # type: ignore[arg-type]
+    assert saved.episodes_done == len(rows(run)) >= recorded
+    # --resume alone (in this process: what it reads was written by the one that was stopped): the settings are
+    # the run's, and the run goes on to its own budget.
+    assert main(["train", "--out", str(run), "--resume"]) == 0
+    assert "4 episodes" in capsys.readouterr().out
+    config = Config.from_dict(json.loads((run / "config.json").read_text()))
+    assert (config.hidden_sizes, config.random_steps, config.noise, config.seed) == ((8, 8), 50, "ou", 3)
+    train(config, out=tmp_path / "unbroken", progress=False)
+    assert returns_and_steps(run) == returns_and_steps(tmp_path / "unbroken")
+
+
+def test_resume_refuses_a_setting_given_again_that_differs_and_lets_the_budget_grow(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from pe_ddpg.cli import main
+
+    run = tmp_path / "run"
+    small = ["--set", "max_episode_steps=20", "--set", "hidden_sizes=8,8", "--set", "learning_starts=5", "--quiet"]
+    assert main(["train", "--preset", "thesis", "--episodes", "2", "--out", str(run), *small]) == 0
+    with pytest.raises(SystemExit) as refused:
+        main(["train", "--out", str(run), "--resume", "--set", "hidden_sizes=16,16", "--set", "learning_starts=5"])
+    assert refused.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pe-ddpg: error: cannot resume from ") and \
+        "it was made with hidden_sizes=(8, 8) (this run: (16, 16))" in err and "learning_starts" not in err, err
+    assert main(["train", "--out", str(run), "--resume", "--episodes", "3", "--set", "learning_starts=5"]) == 0
+    assert len(rows(run)) == 3
+    assert json.loads((run / "config.json").read_text())["episodes"] == 3

@@ -22,7 +22,7 @@ import pytest
 import torch
 from pe_ddpg import ReplayBuffer, preset, train
 from pe_ddpg.agent import Agent
-from pe_ddpg.checkpoint import latest_checkpoint
+from pe_ddpg.checkpoint import latest_checkpoint, read_checkpoint
 from pe_ddpg.learner import BackgroundLearner, LearnerError
 from pe_ddpg.run_folder import EPISODE_COLUMNS, REALTIME_COLUMNS
 from pe_ddpg.stats import BetaSchedule
@@ -169,24 +169,39 @@ def test_an_interrupt_stops_the_learner_too_and_the_run_resumes(tmp_path: Path) 
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="sends SIGINT")
+@pytest.mark.parametrize(("interrupt", "code", "said"), [(signal.SIGINT, 130, "interrupted"),
+                                                         (signal.SIGTERM, 143, "terminated")])
 @pytest.mark.slow
-def test_ctrl_c_stops_the_control_loop_and_the_learner_and_the_run_resumes(tmp_path: Path) -> None:
+def test_an_interrupt_stops_the_control_loop_and_the_learner_and_the_run_resumes(
+        tmp_path: Path, interrupt: int, code: int, said: str) -> None:
     run = tmp_path / "run"
+    # No periodic checkpoint after the first: the one found afterwards is the interrupt's.
     plant = ["--realtime", "0.005", "--preset", "thesis", "--set", "max_episode_steps=40", "--set",
              "hidden_sizes=8,8", "--set", "learning_starts=20", "--set", "random_steps=20", "--set",
-             "checkpoint_every=1", "--quiet"]
+             "checkpoint_every=1000", "--quiet"]
     command = [sys.executable, "-m", "pe_ddpg", "train", "--episodes", "1000", "--out", str(run), *plant]
     with child_process(command, stderr=subprocess.PIPE) as child:
         deadline = time.monotonic() + 120
-        while latest_checkpoint(run / "checkpoints") is None or len(rows(run)) < 2:
-            assert child.poll() is None and time.monotonic() < deadline, "the run never wrote a checkpoint"
-            time.sleep(0.05)
-        child.send_signal(signal.SIGINT)
+        while not (run / "episodes.csv").exists() or len(rows(run)) < 2:
+            assert child.poll() is None and time.monotonic() < deadline, "the run never finished 2 episodes"
+            time.sleep(0.02)
+        recorded = len(rows(run))
+        sent = time.monotonic()
+        child.send_signal(interrupt)  # in the middle of an episode: a 40-step episode takes 0.2 s of plant time
         _, err = child.communicate(timeout=60)  # a learner thread left running would keep the process alive
-    assert child.returncode == 130
-    assert err == "pe-ddpg: interrupted (a run continues from its last checkpoint with --resume)\n"
-    done = subprocess.run([sys.executable, "-m", "pe_ddpg", "train", "--episodes", "4", "--out", str(run),
-                           "--resume", *plant], capture_output=True, text=True, check=False, timeout=120)
+        took = time.monotonic() - sent
+    assert child.returncode == code
+    assert err == f"pe-ddpg: {said} (a run continues from its last checkpoint with --resume)\n"
+    assert took < 30.0  # Slurm's wait between SIGTERM and SIGKILL
+    saved = read_checkpoint(latest_checkpoint(run / "checkpoints"))  # type: ignore[arg-type]
+    assert saved.episodes_done == len(rows(run)) >= recorded
+    done = subprocess.run([sys.executable, "-m", "pe_ddpg", "train", "--episodes", str(saved.episodes_done + 2),
+                           "--out", str(run), "--resume"], capture_output=True, text=True, check=False, timeout=120)
     assert done.returncode == 0, done.stderr
-    assert "4 episodes" in done.stdout and "real time at 5 ms: achieved period median" in done.stdout
-    assert len(rows(run)) == 4
+    assert f"{saved.episodes_done + 2} episodes" in done.stdout
+    assert "real time at 5 ms: achieved period median" in done.stdout
+    # Every episode once: numbered in order, each one's steps following the one before's.
+    table = rows(run)
+    assert [int(row["episode"]) for row in table] == list(range(1, saved.episodes_done + 3))
+    totals = [int(row["total_steps"]) for row in table]
+    assert totals == [sum(int(row["steps"]) for row in table[:k + 1]) for k in range(len(table))]

@@ -18,7 +18,7 @@ from typing import Any, cast, get_args
 from .buffers import BufferFileError
 from .checkpoint import CheckpointError
 from .config import PRESETS, Algorithm, Config, ConfigError, Prioritization, preset
-from .run_folder import require_folder_path
+from .run_folder import require_folder_path, saved_config
 from .study import StudyError
 
 __all__ = ["main"]
@@ -98,7 +98,12 @@ def _report_library_warnings() -> None:
 
 
 def config_from_options(options: argparse.Namespace) -> Config:
-    """The preset, then the named options, then every --set, in that order."""
+    """The preset, then the named options, then every --set, in that order.
+
+    With --resume and a run in --out, the run's own settings (its config.json) take the preset's place: a run
+    continues as it was made, and what the command line gives again must agree with it, but for the budget
+    (see pe_ddpg.run_folder.RESUMABLE_CHANGES). An explicit --preset is compared whole, as a fresh run's settings.
+    """
     changes: dict[str, Any] = {}
     for name, option in (("algo", "algo"), ("env_id", "env"), ("episodes", "episodes"), ("seed", "seed"),
                          ("actors", "actors"), ("shards", "shards"), ("ray_address", "ray_address"),
@@ -107,23 +112,29 @@ def config_from_options(options: argparse.Namespace) -> Config:
             changes[name] = getattr(options, option)
     if getattr(options, "free_actors", False):
         changes["ratio_tolerance"] = None
-    if getattr(options, "sequential", False):
-        if getattr(options, "realtime", None) is None:
-            raise ConfigError("--sequential: only for a real-time run (--realtime PERIOD)")
-        changes["realtime_learner"] = "sequential"
     if getattr(options, "tensorboard", False):
         changes["tensorboard"] = True
     for assignment in options.set or ():
         key, value = Config.parse_setting(assignment)
         changes[key] = value
-    if changes.get("actors") is None:  # a distributed option given alone would otherwise pass as the default
+    saved = None
+    if getattr(options, "resume", False) and options.out is not None and options.preset is None:
+        saved = saved_config(Path(options.out))
+    if getattr(options, "sequential", False):
+        if changes.get("realtime", saved.realtime if saved is not None else None) is None:
+            raise ConfigError("--sequential: only for a real-time run (--realtime PERIOD)")
+        changes["realtime_learner"] = "sequential"
+    if changes.get("actors", saved.actors if saved is not None else None) is None:
+        # A distributed option given alone would otherwise pass as the default.
         given = [flag for flag, option in (("--shards", "shards"), ("--ray-address", "ray_address"),
                                            ("--ratio-tolerance", "ratio_tolerance"))
                  if getattr(options, option, None) is not None]
         given += ["--free-actors"] if getattr(options, "free_actors", False) is True else []
         if given:
             raise ConfigError(f"{', '.join(given)}: only for a distributed run (--actors N)")
-    return preset(options.preset, **changes)
+    if saved is not None:
+        return saved.replace(**changes)
+    return preset(options.preset or "default", **changes)
 
 
 def _train(options: argparse.Namespace) -> int:
@@ -397,11 +408,14 @@ def _parser() -> argparse.ArgumentParser:
                                             "in pe_ddpg.Config.")
     train.add_argument("--algo", choices=get_args(Algorithm), help="default: pe-ddpg")
     train.add_argument("--env", help="a gymnasium environment id (default: Pendulum-v1)")
-    train.add_argument("--preset", choices=tuple(PRESETS), default="default")
+    train.add_argument("--preset", choices=tuple(PRESETS),
+                       help="default: default (with --resume, the settings the run was made with)")
     train.add_argument("--episodes", type=int)
     train.add_argument("--seed", type=int)
     train.add_argument("--out", help="run folder (default: runs/<env>__<algo>__seed<seed>__<time>)")
-    train.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    train.add_argument("--resume", action="store_true",
+                       help="continue the run in --out from its last checkpoint, with the settings it was made with "
+                            "(its config.json); a budget (--episodes, --set steps=N) given may be larger")
     train.add_argument("--set", action="append", metavar="KEY=VALUE", help="change any setting (repeatable)")
     train.add_argument("--actors", type=int, metavar="N",
                        help="Ape-X on Ray: N rollout actors feeding sharded prioritized replay, one learner "

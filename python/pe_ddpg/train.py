@@ -13,7 +13,7 @@ from .agent import torch_settings
 from .config import Config
 from .lifecycle import RunLifecycle
 from .loop import train_in_process
-from .run_folder import EpisodeCallback, TrainResult
+from .run_folder import EpisodeCallback, TrainResult, saved_config
 
 __all__ = ["train"]
 
@@ -23,8 +23,12 @@ def train(config: Config | None = None, *, out: str | Path | None = None, resume
           on_episode: EpisodeCallback | None = None) -> TrainResult:
     """Train DDPG or PE-DDPG as ``config`` says; return the agent and the per-episode records.
 
+    config: the settings; None is the defaults, or with ``resume``, the settings of the run in ``out`` (its
+        config.json), so that a run continues as it was made.
     out: the run folder (default ``runs/<env>__<algo>__seed<seed>__<time>``).
-    resume: continue from the newest checkpoint in ``out`` (or start afresh if there is none).
+    resume: continue from the newest checkpoint in ``out`` (or start afresh if there is none); a config that
+        computes otherwise than the one the checkpoint was made with is refused, naming the settings that differ
+        (the budget, ``episodes`` or ``steps``, may be larger).
     progress: False for silence; otherwise a progress line on standard error, rewritten after every episode on a
         terminal (or always, with True), and in a log (None, standard error not a terminal) a plain line every
         10 episodes or 30 seconds, whichever comes later.
@@ -32,7 +36,8 @@ def train(config: Config | None = None, *, out: str | Path | None = None, resume
     on_episode: called with each episode's record (the row of episodes.csv) as it ends; returning False ends the
         run there, with a checkpoint, as ``stop_after`` does (SB3's callbacks have the same rule).
     """
-    config = config or Config()
+    if config is None:
+        config = (saved_config(Path(out)) if resume and out is not None else None) or Config()
     with torch_settings(config.torch_threads, config.flush_denormals):
         if config.actors is not None:
             from .distributed import import_ray
