@@ -3,7 +3,6 @@ driver that started its own Ray cluster (every Ray process it started is gone af
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import math
 import os
@@ -12,9 +11,8 @@ import subprocess
 import sys
 import time
 import types
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, ClassVar, cast
 
 import pytest
 from pe_ddpg import Config, ConfigError, preset
@@ -101,110 +99,6 @@ def test_the_ledger_counts_what_a_dead_shard_had_taken_since_its_checkpoint_as_l
     resumed.acknowledged(0, "c", 20)
     assert resumed.started(0, "d", restored=380) == 20 and resumed.started(0, "e", restored=380) == 0
     assert resumed.lost() == 140 and resumed.inserted == 520
-
-
-@contextlib.contextmanager
-def interrupt_handlers(handler: Callable[[int, types.FrameType | None], None]) -> Iterator[None]:
-    """``handler`` for SIGINT and SIGTERM within the block (set here: a background job of a script starts with
-    SIGINT ignored), the handlers before it put back after, whatever happens."""
-    previous = {signum: signal.signal(signum, handler) for signum in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for signum, handler_before in previous.items():
-            signal.signal(signum, handler_before)
-
-
-@pytest.mark.parametrize("interrupt", [signal.SIGINT, signal.SIGTERM])
-def test_an_interrupt_during_a_poll_acts_once_the_answers_are_booked(interrupt: int) -> None:
-    from pe_ddpg.distributed.routing import interrupts_held
-
-    received: list[int] = []
-    booked: list[bool] = []
-
-    def handler(signum: int, frame: types.FrameType | None) -> None:
-        received.append(signum)
-        raise KeyboardInterrupt
-
-    def poll() -> None:
-        with interrupts_held():
-            os.kill(os.getpid(), interrupt)
-            time.sleep(0.05)  # the signal is delivered in here, and waits
-            booked.append(received == [])
-
-    def interrupted() -> None:
-        os.kill(os.getpid(), interrupt)
-        time.sleep(1.0)
-
-    with interrupt_handlers(handler):
-        with pytest.raises(KeyboardInterrupt):
-            poll()
-        assert booked == [True] and received == [interrupt]
-        # The handlers are back as they were: the next interrupt acts at once.
-        assert signal.getsignal(signal.SIGINT) is handler and signal.getsignal(signal.SIGTERM) is handler
-        with pytest.raises(KeyboardInterrupt):
-            interrupted()
-        assert received == [interrupt, interrupt]
-
-
-@pytest.mark.parametrize("interrupt", [signal.SIGINT, signal.SIGTERM])
-def test_an_interrupt_while_a_chunk_is_sent_leaves_the_insert_in_flight(interrupt: int) -> None:
-    """A checkpoint's settle waits for every insert a shard may apply: none is sent without being in flight."""
-    from pe_ddpg.distributed.routing import ChunkRouter
-
-    class Insert:
-        def remote(self, chunk: object) -> str:
-            os.kill(os.getpid(), interrupt)  # delivered while the call goes out, before the router records it
-            time.sleep(0.05)
-            return "status"
-
-    def handler(signum: int, frame: types.FrameType | None) -> None:
-        raise KeyboardInterrupt
-
-    router = ChunkRouter([cast(Any, types.SimpleNamespace(insert=Insert()))], TransitionLedger(shards=1),
-                         RemoteCalls(), serving=lambda: [0], timeout=1.0)
-    with interrupt_handlers(handler), pytest.raises(KeyboardInterrupt):
-        router.send(cast(Any, "chunk"), 10)
-    assert router.pending == 10
-
-
-@pytest.mark.parametrize("interrupt", [signal.SIGINT, signal.SIGTERM])
-def test_an_interrupt_while_an_episode_is_written_acts_once_it_is_counted(interrupt: int) -> None:
-    """The checkpoint an interrupt ends a distributed run with counts exactly the rows of episodes.csv."""
-    from pe_ddpg.distributed.actor import Episode, RolloutReport
-    from pe_ddpg.distributed.run import _ActorSlot, _Run
-    from pe_ddpg.stats import UpdateStats
-
-    rows: list[dict[str, float]] = []
-    counted_when_interrupted: list[int] = []
-
-    class Folder:
-        returns: ClassVar[list[float]] = []
-
-        def append_episode(self, record: dict[str, float]) -> None:
-            rows.append(record)
-            os.kill(os.getpid(), interrupt)  # the signal is delivered here, between the row and its count
-            time.sleep(0.05)
-
-    def handler(signum: int, frame: types.FrameType | None) -> None:
-        counted_when_interrupted.append(run.episodes_done)
-        raise KeyboardInterrupt
-
-    run = _Run.__new__(_Run)
-    run.config = Config(episodes=10, checkpoint_every=100)
-    run.folder = cast(Any, Folder())
-    run.episodes_done, run.stop_at, run.total_steps, run.stats = 3, 10, 600, UpdateStats()
-    run.learner = cast(Any, types.SimpleNamespace(updates=7))
-    run.limiter = SampleToInsertRatio(64.0, 1, None)
-    run.calls, run.display = RemoteCalls(), cast(Any, types.SimpleNamespace(show=lambda record, returns: None))
-    run.on_episode, run.evaluation = None, None
-    report = RolloutReport(actor=0, incarnation="a", steps=200, transitions=200,
-                           episodes=[Episode(actor=0, episode_return=-1.0, steps=200, wall_seconds=0.1)],
-                           weight_fetches_failed=0, rng_states={})
-    with interrupt_handlers(handler), pytest.raises(KeyboardInterrupt):
-        run._book(0, _ActorSlot(cast(Any, None)), report)
-    assert [row["episode"] for row in rows] == [4]
-    assert counted_when_interrupted == [4] and run.episodes_done == 4
 
 
 def test_remote_calls_are_counted_by_kind_and_outcome() -> None:
@@ -369,9 +263,13 @@ def test_a_stop_writes_a_checkpoint_and_leaves_no_ray_process_running(
             started.update(descendants(child.pid))
             time.sleep(0.2)
         started.update(descendants(child.pid))
+        sent = time.monotonic()
         stop(child.pid)
         _, err = child.communicate(timeout=120)
+        took = time.monotonic() - sent
         assert child.returncode == code, err
+        if code == 143:
+            assert took < 30.0  # Slurm's wait between SIGTERM and SIGKILL
         assert err.endswith(f"pe-ddpg: {said} (a run continues from its last checkpoint with --resume)\n"), err
         ray_processes = {pid: command for pid, command in started.items()
                          if "raylet" in command or "gcs_server" in command or command.startswith("ray::")}
@@ -393,21 +291,26 @@ def test_a_stop_writes_a_checkpoint_and_leaves_no_ray_process_running(
     # Inserts on their way when the stop came are waited for, and the signal waits while an answer is booked: the
     # shards hold exactly what the checkpoint counts.
     assert len(saved.buffers) == 2 and sum(len(b) for b in saved.buffers) == saved.counters["inserts"] > 0
-    if code != 130:
-        return  # the same checkpoint either way: resuming from it is shown once, after Ctrl-C (a Ray start saved)
+    if code != 143:
+        return  # the same checkpoint either way: resuming from it is shown once, after SIGTERM (a Ray start saved)
+    # --resume with the budget alone: the run's own settings, its actors and shards among them.
     done = subprocess.run([sys.executable, "-m", "pe_ddpg", "train", "--episodes", str(saved.episodes_done + 2),
-                           "--out", str(run), "--resume", *DISTRIBUTED], capture_output=True, text=True, check=False,
-                          timeout=180)
+                           "--out", str(run), "--resume"], capture_output=True, text=True, check=False, timeout=180)
     assert done.returncode == 0 and f"{saved.episodes_done + 2} episodes" in done.stdout, done.stderr
     assert "samples per inserted transition" in done.stdout
     inserted, stored = (int(done.stdout.split(word)[0].split()[-1]) for word in (" inserted = ", " stored + "))
     assert inserted == stored > saved.counters["inserts"]  # the ledger goes on from the checkpoint's
+    assert [int(row["episode"]) for row in _rows(run)] == list(range(1, saved.episodes_done + 3))
+
+
+def _rows(run: Path) -> list[dict[str, str]]:
+    with (run / "episodes.csv").open() as handle:
+        return list(csv.DictReader(handle))
 
 
 def _episodes(run: Path) -> int:
     try:
-        with (run / "episodes.csv").open() as handle:
-            return len(list(csv.DictReader(handle)))
+        return len(_rows(run))
     except FileNotFoundError:
         return 0
 

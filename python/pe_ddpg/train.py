@@ -1,8 +1,8 @@
 """pe_ddpg.train, the public entry point: a config goes to the single-process loop (:mod:`pe_ddpg.loop`,
 Algorithm 1 of the thesis) or, with ``actors`` set, to the Ape-X driver on Ray (:mod:`pe_ddpg.distributed`).
 
-Both sit below this module and share the agent, the buffers, the run folder
-and the checkpoints; neither imports it.
+Both sit below this module and keep their run's life through the same
+:class:`pe_ddpg.lifecycle.RunLifecycle`; neither imports this module.
 """
 
 from __future__ import annotations
@@ -34,7 +34,11 @@ def train(config: Config | None = None, *, out: str | Path | None = None, resume
         10 episodes or 30 seconds, whichever comes later.
     stop_after: stop, with a checkpoint, after this many episodes of this call.
     on_episode: called with each episode's record (the row of episodes.csv) as it ends; returning False ends the
-        run there, with a checkpoint, as ``stop_after`` does (SB3's callbacks have the same rule).
+        run there, with a checkpoint, as ``stop_after`` does (SB3's callbacks have the same rule), and raising
+        KeyboardInterrupt writes that checkpoint before the exception goes on.
+
+    SIGINT and SIGTERM end the run with a checkpoint of every finished episode, within ``interrupt_grace`` and a
+    checkpoint's writing (:mod:`pe_ddpg.lifecycle`), and then act as they would have.
     """
     if config is None:
         config = (saved_config(Path(out)) if resume and out is not None else None) or Config()
@@ -43,9 +47,10 @@ def train(config: Config | None = None, *, out: str | Path | None = None, resume
             from .distributed import import_ray
 
             import_ray(f"actors={config.actors}")  # before anything imports Ray: it reads its settings on import
+        life = RunLifecycle(config, out=out, resume=resume, progress=progress, stop_after=stop_after,
+                            on_episode=on_episode)
+        if config.actors is not None:
             from .distributed.run import train_distributed
 
-            return train_distributed(config, out=out, resume=resume, progress=progress, stop_after=stop_after,
-                                     on_episode=on_episode)
-        return train_in_process(config, RunLifecycle(config, out=out, resume=resume, progress=progress,
-                                                     stop_after=stop_after, on_episode=on_episode))
+            return train_distributed(config, life)
+        return train_in_process(config, life)

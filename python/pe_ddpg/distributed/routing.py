@@ -27,15 +27,12 @@ not a definition (bench/soak.py and the tests assert it).
 from __future__ import annotations
 
 import collections
-import contextlib
 import itertools
 import logging
-import signal
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from types import FrameType
 
 import ray
 from ray.actor import ActorHandle
@@ -175,18 +172,11 @@ class ChunkRouter:
 
     def send(self, chunk: ray.ObjectRef[Chunk | None], transitions: int) -> None:
         """Insert ``chunk`` (an actor's second return value) into the next serving shard."""
-        # Between an insert's call and its entry in _in_flight, an interrupt would leave a chunk in a shard that
-        # no settle waits for and the ledger never counts.
-        with interrupts_held():
-            self._waiting.append(_Insert(chunk, transitions))
-            self._dispatch()
+        self._waiting.append(_Insert(chunk, transitions))
+        self._dispatch()
 
     def poll(self, wait: float = 0.0) -> None:
         """Book the inserts that have answered (waiting up to ``wait`` seconds for all of them) in the ledger."""
-        with interrupts_held():
-            self._poll(wait)
-
-    def _poll(self, wait: float) -> None:
         if self._in_flight:
             refs = list(self._in_flight)
             ready, _ = ray.wait(refs, num_returns=len(refs), timeout=wait)
@@ -236,29 +226,3 @@ class ChunkRouter:
             return
         self.ledger.acknowledged(insert.shard, status.incarnation, insert.transitions)
 
-
-@contextlib.contextmanager
-def interrupts_held() -> Iterator[None]:
-    """Ctrl-C and SIGTERM (whose Python handlers raise) wait until the block has run, then act as they would have.
-
-    Between two records that must agree (an insert sent and its entry in flight; a shard's answer and its booking;
-    an episode's row and its count), an interrupt would leave the checkpoint it ends with disagreeing with what
-    was written; held over the block (a poll waits at most its ``wait``), the books stay exact."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    held: list[tuple[int, FrameType | None]] = []
-    handlers: dict[int, Callable[[int, FrameType | None], object]] = {}
-    for interrupt in (signal.SIGINT, signal.SIGTERM):
-        handler = signal.getsignal(interrupt)
-        if callable(handler):
-            handlers[interrupt] = handler
-    for number in handlers:
-        signal.signal(number, lambda number, frame: held.append((number, frame)))
-    try:
-        yield
-    finally:
-        for number, handler in handlers.items():
-            signal.signal(number, handler)
-        for number, frame in held[:1]:  # the first one acts; it ends the run
-            handlers[number](number, frame)

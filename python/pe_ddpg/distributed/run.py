@@ -3,9 +3,10 @@
 ``pe_ddpg.train(config)`` comes here when ``config.actors`` is set. The driver
 process is the learner (its Agent on ``config.device``); between updates it
 hands out rollout calls (two in flight per actor, so an actor never waits for
-the driver), writes every finished episode to episodes.csv, syncs the weights
-and writes checkpoints. Ctrl-C writes a checkpoint and stops every Ray process
-the run started.
+the driver), hands every finished episode to the run's lifecycle (pe_ddpg.lifecycle, which
+records it, evaluates and checkpoints), and syncs the weights. An interrupt
+ends the run at the next moment its books agree, with a checkpoint, and stops
+every Ray process the run started.
 """
 
 from __future__ import annotations
@@ -14,9 +15,8 @@ import logging
 import time
 import uuid
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
@@ -28,18 +28,17 @@ from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from ..agent import Agent
 from ..buffers import load_buffer, make_buffer
-from ..checkpoint import Checkpoint, CheckpointError, read_checkpoint, read_newest_intact, shard_file, write_checkpoint
+from ..checkpoint import Checkpoint, CheckpointError, shard_file
 from ..config import Config, ConfigError
 from ..envs import episode_step_limit, flat_sizes, make_env
-from ..evaluate import PeriodicEvaluation
-from ..progress import RunProgress, progress_style
-from ..run_folder import EpisodeCallback, RunFolder, TrainResult, default_run_path, require_resumable
+from ..lifecycle import RunLifecycle, Snapshot
+from ..run_folder import TrainResult
 from ..stats import BetaSchedule, UpdateStats, episode_record
 from . import init_ray
 from .actor import RolloutActor, RolloutReport, Weights
 from .learner import Learner, ShardedReplay
 from .rate_limiter import SampleToInsertRatio
-from .routing import Accounts, ChunkRouter, RemoteCalls, TransitionLedger, interrupts_held
+from .routing import Accounts, ChunkRouter, RemoteCalls, TransitionLedger
 from .shard import Chunk, ReplayShard, SavedShard, shard_buffer, shard_capacity
 from .startup import StartError, Starting, wait_until_started
 
@@ -57,9 +56,8 @@ _RETRY_AFTER = 1.0
 SHARD_STREAM, LEARNER_STREAM = 2, 3
 
 
-def train_distributed(config: Config, *, out: str | Path | None, resume: bool, progress: bool | None,
-                      stop_after: int | None, on_episode: EpisodeCallback | None) -> TrainResult:
-    """pe_ddpg.train for ``config.actors`` actors on Ray (see pe_ddpg.train for the arguments)."""
+def train_distributed(config: Config, life: RunLifecycle) -> TrainResult:
+    """pe_ddpg.train for ``config.actors`` actors on Ray, its run's life kept by ``life``."""
     env = make_env(config)
     try:
         steps_per_episode = episode_step_limit(env, config)
@@ -68,33 +66,19 @@ def train_distributed(config: Config, *, out: str | Path | None, resume: bool, p
         env.close()
     torch.manual_seed(config.seed)  # torch's threads and subnormal flushing are set by pe_ddpg.train
     agent = Agent.from_config(config, obs_dim, act_dim)
-    path = Path(out) if out is not None else default_run_path(config)
-    checkpoint = read_newest_intact(path / "checkpoints", read_checkpoint) if resume else None
-    if resume:
-        require_resumable(path, config, checkpoint)
+    checkpoint = life.checkpoint
     if checkpoint is not None:
         if len(checkpoint.buffers) != config.shards:
             raise CheckpointError(f"cannot resume from {checkpoint.path}: it holds {len(checkpoint.buffers)} "
                                   f"replay shard(s), this run has shards={config.shards}")
         agent.load_state_dict(checkpoint.agent_state)
         torch.set_rng_state(checkpoint.torch_rng)
-    episodes_done = checkpoint.episodes_done if checkpoint is not None else 0
-    # On resume, episodes after the checkpoint (or all, without one) are done again.
-    folder = RunFolder.create(path, config, resume=resume, episodes_done=episodes_done)
-    run: _Run | None = None
-    try:
-        with _cluster(config.ray_address):
-            run = _Run(config, agent, folder, checkpoint, obs_dim, act_dim, steps_per_episode)
-            try:
-                return run.train(progress=progress, stop_after=stop_after, on_episode=on_episode)
-            finally:
-                run.stop()
-    except BaseException:
-        if run is None or run.episodes_done == episodes_done:
-            folder.discard()  # a run that failed before its first episode leaves no folder behind
-        raise
-    finally:
-        folder.close()
+    with life.open(), _cluster(config.ray_address):
+        run = _Run(config, agent, life, obs_dim, act_dim, steps_per_episode)
+        try:
+            return run.train()
+        finally:
+            run.stop()
 
 
 @contextmanager
@@ -147,17 +131,16 @@ class _ActorSlot:
 class _Run:
     """One distributed run, from its shards and actors to its last checkpoint."""
 
-    def __init__(self, config: Config, agent: Agent, folder: RunFolder, checkpoint: Checkpoint | None, obs_dim: int,
-                 act_dim: int, steps_per_episode: int) -> None:
-        self.config, self.agent, self.folder = config, agent, folder
+    def __init__(self, config: Config, agent: Agent, life: RunLifecycle, obs_dim: int, act_dim: int,
+                 steps_per_episode: int) -> None:
+        self.config, self.agent, self.life = config, agent, life
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.beta_at = BetaSchedule.of_run(config, steps_per_episode)
+        checkpoint = life.checkpoint
         counters = checkpoint.counters if checkpoint is not None else {}
         rng_states = checkpoint.rng_states if checkpoint is not None else {}
-        self.episodes_done = checkpoint.episodes_done if checkpoint is not None else 0
-        self.total_steps = checkpoint.total_steps if checkpoint is not None else 0
-        self.last_checkpoint = checkpoint.path if checkpoint is not None else None
-        self.last_counters = counters
+        self.total_steps = life.total_steps
+        """Steps the actors have reported, the unfinished episodes' included."""
         self.accounts: Accounts | None = None
         self.limiter = SampleToInsertRatio(
             config.samples_per_insert or config.batch_size / config.replay_period, max(config.learning_starts, 1),
@@ -165,8 +148,6 @@ class _Run:
         sampling_rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(LEARNER_STREAM,)))
         if "learner" in rng_states:
             sampling_rng.bit_generator.state = rng_states["learner"]
-        # On the driver, between learner steps: the agent is still while it plays.
-        self.evaluation = PeriodicEvaluation(config, folder) if config.eval_every is not None else None
         self.calls = RemoteCalls()
         self.ledger = TransitionLedger(config.shards, inserted=counters.get("inserts", 0),
                                        lost_before=counters.get("lost", 0))
@@ -207,8 +188,6 @@ class _Run:
             if hasattr(self, "learner"):
                 self.learner.close()
             self._kill_remote()
-            if self.evaluation is not None:
-                self.evaluation.close()
             raise
 
     def _wait_for_actors(self) -> None:
@@ -229,31 +208,16 @@ class _Run:
 
     # ---------------------------------------------------------------- the run
 
-    def train(self, *, progress: bool | None, stop_after: int | None,
-              on_episode: EpisodeCallback | None) -> TrainResult:
-        config = self.config
-        self.display = RunProgress(config.episodes, None, progress_style(progress))
-        self.on_episode = on_episode
-        self.stop_at = config.episodes if stop_after is None else min(config.episodes,
-                                                                        self.episodes_done + stop_after)
-        first_episode = self.episodes_done
-        try:
-            while self.episodes_done < self.stop_at:
+    def train(self) -> TrainResult:
+        # Evaluations run on the driver between learner steps: the agent is still while it plays.
+        with self.life.collecting(act=self.agent.act, paused=nullcontext, snapshot=self._snapshot):
+            while self.life.going():
                 self._launch()
                 busy = self._learn()
                 self._take_reports(wait=0.0 if busy else _IDLE_WAIT)
                 self.router.poll()
                 self.limiter.inserts = self.ledger.inserted  # one count of the inserts: the ledger's
-            with self.learner.lock:  # a shard killed near the end is waited for: the last checkpoint holds its own
-                self.replay.recover(config.remote_timeout)
-            self._save_checkpoint()
-            self.accounts = self._accounts()
-        except KeyboardInterrupt:
-            if self.episodes_done > first_episode:
-                self._save_checkpoint()
-            raise
-        finally:
-            self.display.close()
+        self.accounts = self._accounts()
         self._warn_if_outrun()
         metrics = {"updates": float(self.learner.updates), "inserts": float(self.limiter.inserts),
                    "samples_per_insert": self.limiter.achieved(),
@@ -263,8 +227,7 @@ class _Run:
             metrics.update(stored=float(self.accounts.stored), overwritten=float(self.accounts.overwritten),
                            lost=float(self.accounts.lost))
         metrics.update({f"calls_{key}": float(count) for key, count in sorted(self.calls.counts.items())})
-        return TrainResult(run_dir=self.folder.path, config=config, agent=self.agent,
-                           episodes=self.folder.read_episodes(), metrics=metrics)
+        return self.life.result(self.agent, metrics)
 
     def _warn_if_outrun(self) -> None:
         """Free actors on a fast simulator collect far more than the learner can use: say so, and what holds the
@@ -281,8 +244,6 @@ class _Run:
         outlive it otherwise)."""
         self.learner.close()
         self._kill_remote()
-        if self.evaluation is not None:
-            self.evaluation.close()
 
     def _kill_remote(self) -> None:
         for handle in [slot.handle for slot in self.actors] + self.shards:
@@ -364,26 +325,14 @@ class _Run:
         if report.weight_fetches_failed:
             self.calls.count("failed", "weights", report.weight_fetches_failed)
         for episode in report.episodes:
-            if self.episodes_done >= self.stop_at:
+            if self.life.episodes_done >= self.life.stop_at:
                 break  # its transitions are stored; the run has all the episodes it asked for
-            record = episode_record(self.episodes_done + 1, episode.episode_return, episode.steps,
+            record = episode_record(self.life.episodes_done + 1, episode.episode_return, episode.steps,
                                     self.total_steps, episode.wall_seconds, self.stats)
             record.update(actor=episode.actor, updates=self.learner.updates,
                           samples_per_insert=self.limiter.achieved())
-            # The row and its count together: an interrupt between them would end the run with a checkpoint
-            # counting one episode more (none could resume it) or one fewer than episodes.csv holds.
-            with interrupts_held():
-                self.folder.append_episode(record)
-                self.episodes_done += 1
             self.stats = UpdateStats()
-            self.display.show(record, self.folder.returns)
-            if self.on_episode is not None and self.on_episode(record) is False:
-                self.stop_at = self.episodes_done
-            if self.evaluation is not None and self.evaluation.due(
-                    self.total_steps, ending=self.episodes_done == self.config.episodes):
-                self.evaluation.run(self.agent.act, self.episodes_done, self.total_steps)
-            if self.episodes_done % self.config.checkpoint_every == 0 and self.episodes_done < self.stop_at:
-                self._save_checkpoint()
+            self.life.episode_ended(record)
 
     # ---------------------------------------------------------------- learner
 
@@ -404,7 +353,10 @@ class _Run:
 
     # ---------------------------------------------------------------- checkpoints
 
-    def _save_checkpoint(self) -> None:
+    def _snapshot(self, final: bool) -> Snapshot:
+        if final:  # a shard killed near the end is waited for: the last checkpoint holds its own
+            with self.learner.lock:
+                self.replay.recover(self.config.remote_timeout)
         # Every insert sent has answered first, so that the shards hold exactly what the ledger counts.
         self.router.settle(self.config.remote_timeout)
         self.limiter.inserts = self.ledger.inserted
@@ -417,18 +369,15 @@ class _Run:
                  for k, snapshot in enumerate(snapshots)]
         counters = {"updates": self.learner.updates, "samples": self.limiter.samples, "inserts": self.ledger.inserted,
                     "lost": self.ledger.lost(), **{f"shard{k}_added": shard.added for k, shard in enumerate(saved)}}
-        self.last_checkpoint = write_checkpoint(
-            self.folder.checkpoints, config=self.config, episodes_done=self.episodes_done, total_steps=self.total_steps,
-            agent_state=self.agent.state_dict(), buffer=[shard.buffer for shard in saved], rng_states=rng_states,
-            keep=self.config.keep_checkpoints, counters=counters)
-        self.last_counters = counters
+        return Snapshot(self.total_steps, self.agent.state_dict(), [shard.buffer for shard in saved], rng_states,
+                        counters)
 
     def _saved_shard(self, k: int) -> SavedShard | None:
         """Shard k in the run's last checkpoint (None before the first)."""
-        if self.last_checkpoint is None:
+        if self.life.last_checkpoint is None:
             return None
-        buffer = shard_buffer(load_buffer(self.last_checkpoint / shard_file(k)))
-        return SavedShard(buffer, self.last_counters.get(f"shard{k}_added", len(buffer)))
+        buffer = shard_buffer(load_buffer(self.life.last_checkpoint / shard_file(k)))
+        return SavedShard(buffer, self.life.last_counters.get(f"shard{k}_added", len(buffer)))
 
     def _empty_shard(self, k: int) -> SavedShard:
         return SavedShard(shard_buffer(make_buffer(self.config, self.obs_dim, self.act_dim, seed=k,
