@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pe_ddpg
@@ -65,7 +66,6 @@ def test_package_exports():
     assert pe_ddpg.ReplayBuffer is ReplayBuffer
     assert pe_ddpg.Batch is Batch
     assert issubclass(BufferFileError, ValueError)
-    assert set(pe_ddpg.__all__) == {"__version__", *pe_ddpg._HOMES}  # each public name has its module
     for name in pe_ddpg.__all__:  # every public name resolves, and dir() lists it
         assert getattr(pe_ddpg, name) is not None and name in dir(pe_ddpg)
     with pytest.raises(AttributeError, match="has no attribute 'PrioritisedReplayBuffer'"):
@@ -78,11 +78,17 @@ def test_the_buffers_and_the_replay_shards_import_without_torch():
             "PrioritizedReplayBuffer(8, 3, 1); print(sorted(m for m in ('torch', 'gymnasium') if m in sys.modules))")
     found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
     assert found.stdout.strip() == "[]", found.stdout
-    # A submodule imported before its function is asked for (`train`, `evaluate`) leaves the function exported.
-    code = ("import types, pe_ddpg.train, pe_ddpg.evaluate; from pe_ddpg import train, evaluate; "
+    # The functions' modules imported first leave the functions exported: no module shares a public name.
+    code = ("import types, pe_ddpg.training, pe_ddpg.evaluation; from pe_ddpg import train, evaluate; "
             "print([isinstance(f, types.FunctionType) for f in (train, evaluate, pe_ddpg.train)])")
     found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
     assert found.stdout.strip() == "[True, True, True]", found.stdout
+
+
+def test_no_module_of_the_package_shares_a_name_it_exports():
+    package = Path(pe_ddpg.__file__).parent
+    modules = {path.stem for path in package.glob("*.py")} | {path.name for path in package.iterdir() if path.is_dir()}
+    assert modules & set(pe_ddpg.__all__) == set()
 
 
 @pytest.mark.parametrize("kind", KINDS)

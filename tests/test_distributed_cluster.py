@@ -19,8 +19,8 @@ from typing import Any
 import pytest
 from pe_ddpg import preset, train
 from pe_ddpg.checkpoint import latest_checkpoint, read_checkpoint
-from pe_ddpg.config import ConfigError
 from pe_ddpg.distributed.local_cluster import LocalCluster  # sets Ray's loopback settings before Ray is imported
+from pe_ddpg.errors import RunError
 from pe_ddpg.study import RunSpec, is_finished, run_study
 from processes import child_process, descendants
 from test_distributed import FAST, rows  # skips this module too where Ray is missing
@@ -209,7 +209,7 @@ def test_start_up_waits_for_actors_that_are_starting_and_says_which_were_not_pla
     assert any("actor 0 starting on node " in m for m in waits), waits
     # Too short a limit: the run says they were placed and starting, and the setting to raise; nothing is left.
     # (On a machine this busy the shards, waited for first, may be the ones still starting, or one of them.)
-    with pytest.raises(ConfigError, match=r"did not start within 10 s \(startup_timeout\): (actor|replay shard) [01] "
+    with pytest.raises(RunError, match=r"did not start within 10 s \(startup_timeout\): (actor|replay shard) [01] "
                                           r"(and (actor|replay shard) 1 were|was) placed and still starting after "
                                           r"\d+ s .*raise startup_timeout"):
         train(preset("default", **slow, startup_timeout=10.0), out=tmp_path / "short", progress=False)
@@ -217,7 +217,7 @@ def test_start_up_waits_for_actors_that_are_starting_and_says_which_were_not_pla
     # Not placed (as Ray's actor table would show them, with no worker process yet): said so, with the
     # cluster's free CPUs.
     monkeypatch.setattr(startup, "_placed", lambda handle: None)
-    with pytest.raises(ConfigError, match=r"(actor|replay shard) 0 and (actor|replay shard) 1 could not be placed: "
+    with pytest.raises(RunError, match=r"(actor|replay shard) 0 and (actor|replay shard) 1 could not be placed: "
                                           r"Ray found no node for them "
                                           r"\(\d+ of the cluster's \d+ CPUs are free; other jobs may hold the rest\)"):
         train(preset("default", **slow, startup_timeout=4.0), out=tmp_path / "short", progress=False)

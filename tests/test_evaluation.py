@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pe_ddpg import evaluate, load_agent, preset, train
-from pe_ddpg.evaluate import EVALUATION_STREAM
+from pe_ddpg.evaluation import EVALUATION_STREAM
 from pe_ddpg.run_folder import EVALUATION_COLUMNS
 
 # 100-step episodes of Pendulum, small networks, few updates.

@@ -18,7 +18,7 @@ import matplotlib.image
 import numpy as np
 import pytest
 from pe_ddpg import ConfigError, evaluate, load_agent, make_env, preset, train
-from pe_ddpg.evaluate import record_video
+from pe_ddpg.evaluation import record_video
 from pe_ddpg.plot import DPI, EVALUATION_COLUMNS, FIGURE_INCHES, learning_curves, read_run, read_study
 from pe_ddpg.run_folder import EPISODE_COLUMNS, REALTIME_COLUMNS
 from test_cli import one_line_error, run_cli, snapshot

@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from pe_ddpg.config import ConfigError
+from pe_ddpg.errors import RunError
 from pe_ddpg.realtime import (
     PROBE_STEPS,
     ManualClock,
@@ -192,7 +193,7 @@ def test_a_task_slower_than_the_period_is_refused_in_its_first_steps() -> None:
         plant.step(np.zeros(1, np.float32))
     assert plant.task_step_time is None and plant.timing.late_periods == 3
     assert PROBE_STEPS == 10
-    with pytest.raises(ConfigError, match=r"^SteppingTakes takes 80 ms per step \(median of its first 10\), "
+    with pytest.raises(RunError, match=r"^SteppingTakes takes 80 ms per step \(median of its first 10\), "
                                           r"not less than the real-time period of 50 ms: the plant cannot keep its "
                                           r"rate$"):
         plant.step(np.zeros(1, np.float32))

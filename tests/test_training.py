@@ -13,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from pe_ddpg import CheckpointError, Config, ConfigError, load_buffer, preset, train
+from pe_ddpg import CheckpointError, Config, ConfigError, RunError, load_buffer, preset, train
 from pe_ddpg.checkpoint import latest_checkpoint
 
 # Small networks and short episodes: a few hundred steps per run.
@@ -120,7 +120,7 @@ def test_a_run_being_written_by_another_process_is_refused(tmp_path: Path) -> No
     other = (tmp_path / "run" / ".lock").open("ab")
     try:
         assert try_lock(other)
-        with pytest.raises(ConfigError, match="run is in use: another process is writing this run"):
+        with pytest.raises(RunError, match="run is in use: another process is writing this run"):
             train(config, out=tmp_path / "run", progress=False, resume=True)
         assert rows(tmp_path / "run", drop=()) == before
     finally:

@@ -2,54 +2,49 @@
 
 from __future__ import annotations
 
-import sys
 from importlib import import_module
 from importlib.metadata import version as _installed_version
-from types import ModuleType
 from typing import TYPE_CHECKING, Any
+
+from .buffers import (
+    Batch,
+    BufferFileError,
+    PrioritizedReplayBuffer,
+    RankPrioritizedReplayBuffer,
+    ReplayBuffer,
+    load_buffer,
+    make_buffer,
+)
+from .config import PRESETS, Config, ConfigError, preset
+from .errors import RunError
 
 if TYPE_CHECKING:
     from .agent import Agent, UpdateResult
-    from .buffers import (
-        Batch,
-        BufferFileError,
-        PrioritizedReplayBuffer,
-        RankPrioritizedReplayBuffer,
-        ReplayBuffer,
-        load_buffer,
-        make_buffer,
-    )
     from .checkpoint import CheckpointError
-    from .config import PRESETS, Config, ConfigError, preset
     from .envs import make_env
-    from .evaluate import Evaluation, evaluate, load_agent
+    from .evaluation import Evaluation, evaluate, load_agent
     from .run_folder import TrainResult
-    from .train import train
+    from .training import train
 
 # pyproject.toml holds the one version; the installed metadata carries it here.
 __version__ = _installed_version("pe-ddpg")
 
-# The module each public name comes from, imported when the name is first used: the replay buffers need numpy and
-# the engine, not torch, so `from pe_ddpg import PrioritizedReplayBuffer` (a user's own learner, the distributed
-# replay shards) costs a fraction of a second instead of torch's import (3.9 s here, each shard process included).
-_HOMES = {
+# The names whose modules load torch (or gymnasium), each imported from its module when it is first used (PEP 562):
+# the replay buffers and the settings need numpy and the engine alone, so `from pe_ddpg import
+# PrioritizedReplayBuffer` (a user's own learner, a distributed run's replay shards) does not pay torch's import.
+_LAZY = {
     "Agent": "agent", "UpdateResult": "agent",
-    "Batch": "buffers", "BufferFileError": "buffers", "PrioritizedReplayBuffer": "buffers",
-    "RankPrioritizedReplayBuffer": "buffers", "ReplayBuffer": "buffers", "load_buffer": "buffers",
-    "make_buffer": "buffers",
     "CheckpointError": "checkpoint",
-    "PRESETS": "config", "Config": "config", "ConfigError": "config", "preset": "config",
     "make_env": "envs",
-    "Evaluation": "evaluate", "evaluate": "evaluate", "load_agent": "evaluate",
+    "Evaluation": "evaluation", "evaluate": "evaluation", "load_agent": "evaluation",
     "TrainResult": "run_folder",
-    "train": "train",
+    "train": "training",
 }
-
 
 if not TYPE_CHECKING:  # type checkers see the imports above, and flag a name the package does not have
 
     def __getattr__(name: str) -> Any:
-        home = _HOMES.get(name)
+        home = _LAZY.get(name)
         if home is None:
             raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
         value = getattr(import_module(f".{home}", __name__), name)
@@ -58,20 +53,7 @@ if not TYPE_CHECKING:  # type checkers see the imports above, and flag a name th
 
 
 def __dir__() -> list[str]:
-    return sorted({*globals(), *_HOMES})
-
-
-class _Package(ModuleType):
-    """pe_ddpg itself. `train` and `evaluate` name both a submodule and the function the package exports from it;
-    importing the submodule sets it as the package's attribute, which would hide the function. The function stays."""
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if isinstance(value, ModuleType) and _HOMES.get(name) == name:
-            value = getattr(value, name)
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package
+    return sorted({*globals(), *_LAZY})
 
 
 __all__ = [
@@ -86,6 +68,7 @@ __all__ = [
     "PrioritizedReplayBuffer",
     "RankPrioritizedReplayBuffer",
     "ReplayBuffer",
+    "RunError",
     "TrainResult",
     "UpdateResult",
     "__version__",

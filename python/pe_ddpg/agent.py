@@ -27,6 +27,7 @@ larger magnitude, as in the LAP authors' code.
 from __future__ import annotations
 
 import copy
+import inspect
 import io
 import math
 import os
@@ -43,7 +44,7 @@ from ._files import atomic_write
 from .config import Config, ConfigError, CriticLoss, Device, FinalLayerInit, WeightNormalization
 from .networks import Actor, Critic
 
-__all__ = ["Agent", "BatchLike", "UpdateResult"]
+__all__ = ["HYPERPARAMETERS", "Agent", "BatchLike", "UpdateResult"]
 
 
 class BatchLike(Protocol):
@@ -93,6 +94,9 @@ class Agent:
                  twin_critics: bool = False, policy_delay: int = 1, target_noise: float = 0.0,
                  target_noise_clip: float = 0.5, critic_loss: CriticLoss = "mse", loss_alpha: float = 0.4,
                  device: Device = "cpu") -> None:
+        # The keyword parameters above are the agent's hyperparameters, declared once: its state records them
+        # (HYPERPARAMETERS, read from this signature) and from_config fills them from a Config by the same names.
+        given = locals()
         for name, choice, allowed in (("weight_normalization", weight_normalization, WeightNormalization),
                                       ("critic_loss", critic_loss, CriticLoss), ("device", device, Device)):
             if choice not in get_args(allowed):
@@ -106,15 +110,9 @@ class Agent:
                             ("loss_alpha", loss_alpha)):
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-        self.hyperparameters = {"obs_dim": obs_dim, "act_dim": act_dim, "hidden_sizes": tuple(hidden_sizes),
-                                "critic_action_layer": critic_action_layer,
-                                "final_layer_init": final_layer_init, "actor_lr": actor_lr,
-                                "critic_lr": critic_lr,
-                                "critic_weight_decay": critic_weight_decay, "gamma": gamma, "tau": tau,
-                                "weight_normalization": weight_normalization, "twin_critics": twin_critics,
-                                "policy_delay": policy_delay, "target_noise": target_noise,
-                                "target_noise_clip": target_noise_clip, "critic_loss": critic_loss,
-                                "loss_alpha": loss_alpha}
+        self.hyperparameters: dict[str, Any] = {"obs_dim": obs_dim, "act_dim": act_dim,
+                                                **{name: given[name] for name in HYPERPARAMETERS if name != "device"}}
+        self.hyperparameters["hidden_sizes"] = tuple(hidden_sizes)
         self.gamma = gamma
         self.tau = tau
         self.weight_normalization = weight_normalization
@@ -146,14 +144,12 @@ class Agent:
 
     @classmethod
     def from_config(cls, config: Config, obs_dim: int, act_dim: int) -> Agent:
+        """The agent ``config`` describes: each hyperparameter from the setting of its name, but for those below."""
         td3 = config.twin_delayed
-        return cls(obs_dim, act_dim, hidden_sizes=config.hidden_sizes, critic_action_layer=config.critic_action_layer,
-                   final_layer_init=config.final_layer_init, actor_lr=config.actor_lr,
-                   critic_lr=config.critic_lr, critic_weight_decay=config.critic_weight_decay,
-                   gamma=config.gamma, tau=config.tau, weight_normalization=config.weight_normalization,
-                   twin_critics=td3, policy_delay=config.policy_delay if td3 else 1,
-                   target_noise=config.target_noise if td3 else 0.0, target_noise_clip=config.target_noise_clip,
-                   critic_loss=config.critic_loss, loss_alpha=config.alpha, device=config.device)
+        derived: dict[str, Any] = {"twin_critics": td3, "policy_delay": config.policy_delay if td3 else 1,
+                                   "target_noise": config.target_noise if td3 else 0.0, "loss_alpha": config.alpha}
+        return cls(obs_dim, act_dim, **{name: derived[name] if name in derived else getattr(config, name)
+                                        for name in HYPERPARAMETERS})
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The deterministic policy's action mu(obs), float32 in [-1, 1]."""
@@ -332,6 +328,13 @@ def _tensors(batch: BatchLike, device: torch.device, gamma: float) -> tuple[torc
 
 def _as_tuple(value: Any) -> tuple[Any, ...]:
     return tuple(value) if isinstance(value, list | tuple) else (value,)
+
+
+
+HYPERPARAMETERS = tuple(name for name, parameter in inspect.signature(Agent.__init__).parameters.items()
+                        if parameter.kind is inspect.Parameter.KEYWORD_ONLY)
+"""The agent's hyperparameters: the keyword parameters of :class:`Agent`, in order (its state records all but
+``device``, where it trains, which a checkpoint does not fix)."""
 
 
 def _frozen_copy(network: torch.nn.Module) -> torch.nn.Module:

@@ -18,13 +18,15 @@ from typing import Any, cast, get_args
 from .buffers import BufferFileError
 from .checkpoint import CheckpointError
 from .config import PRESETS, Algorithm, Config, ConfigError, Prioritization, preset
+from .errors import RunError
 from .run_folder import require_folder_path, saved_config
 from .study import StudyError
 
 __all__ = ["main"]
 
-# Errors that come from what the user asked for: reported in one line, without a traceback.
-USER_ERRORS = (ConfigError, CheckpointError, BufferFileError, FileNotFoundError, StudyError)
+# Errors that come from what the user asked for, or that end a run for a reason it can name: reported in one line,
+# without a traceback.
+USER_ERRORS = (ConfigError, RunError, CheckpointError, BufferFileError, FileNotFoundError, StudyError)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -138,7 +140,7 @@ def config_from_options(options: argparse.Namespace) -> Config:
 
 
 def _train(options: argparse.Namespace) -> int:
-    from .train import train
+    from .training import train
 
     config = config_from_options(options)
     if options.list_settings:
@@ -173,7 +175,7 @@ def _train(options: argparse.Namespace) -> int:
 
 
 def _evaluate(options: argparse.Namespace) -> int:
-    from .evaluate import evaluate, load_agent, record_video
+    from .evaluation import evaluate, load_agent, record_video
 
     if options.episodes < 1:
         raise ConfigError(f"--episodes must be positive, got {options.episodes}")
@@ -193,7 +195,7 @@ def _evaluate(options: argparse.Namespace) -> int:
 
 
 def _export(options: argparse.Namespace) -> int:
-    from .evaluate import load_agent
+    from .evaluation import load_agent
     from .export import EXPORT_FORMATS, ExportFormat, export_policy, require_onnx_exporter
 
     export_format = cast(ExportFormat, _choices([options.format], "--format", EXPORT_FORMATS)[0])

@@ -189,8 +189,8 @@ class Config:
     interrupt_grace: float = 20.0
     """Seconds a run interrupted by SIGINT or SIGTERM may take to finish the episode in progress before its
     checkpoint (pe_ddpg.lifecycle); an episode not over by then is cut short and played again on resume. With the
-    checkpoint's writing, the default fits in Slurm's 30 s between SIGTERM and SIGKILL (docs/runs.md); 0 cuts the
-    episode at once."""
+    checkpoint's writing, the default fits in Slurm's 30 s between SIGTERM and SIGKILL (docs/guide/runs.md); 0 cuts
+    the episode at once."""
 
     keep_checkpoints: int = 2
     """Checkpoints kept in the run folder; older ones are deleted."""

@@ -16,7 +16,7 @@ resumed run plays again). A distributed run's actors are always in the middle of
 next moment its books agree, with the episodes that came in. Only then does the signal act as it would have: the
 command line exits with 128 + its number (130, 143), a caller's handler runs, or the process ends by the signal's
 default action. A second signal acts at once, leaving the newest checkpoint written before it. So an interrupted
-run ends within ``interrupt_grace`` plus one checkpoint's writing (docs/runs.md gives the figures), and a
+run ends within ``interrupt_grace`` plus one checkpoint's writing (docs/results/interrupts.md has the times), and a
 single-process run resumed from there computes the episodes an unbroken one would have.
 """
 
@@ -39,7 +39,7 @@ import numpy as np
 from .buffers import AnyBuffer
 from .checkpoint import Checkpoint, read_checkpoint, read_newest_intact, write_checkpoint
 from .config import Config
-from .evaluate import PeriodicEvaluation
+from .evaluation import PeriodicEvaluation
 from .progress import RunProgress, progress_style
 from .run_folder import EpisodeCallback, RunFolder, TrainResult, default_run_path, require_resumable
 

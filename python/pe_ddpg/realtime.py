@@ -36,6 +36,7 @@ from gymnasium.wrappers import TransformReward
 
 from ._core import precise_wait
 from .config import ConfigError
+from .errors import RunError
 
 __all__ = ["PROBE_STEPS", "Clock", "ManualClock", "RealTime", "Timing", "TimingSummary", "WallClock",
            "realtime_task", "task_at_rate", "task_with_period"]
@@ -276,7 +277,7 @@ class RealTime(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
             # over 100 ms here, inside the plant's 11th period.
             self.task_step_time = float(statistics.median(self._probe))
             if self.task_step_time >= self.period:
-                raise ConfigError(
+                raise RunError(
                     f"{_task_name(self.env)} takes {self.task_step_time * 1e3:.3g} ms per step (median of its first "
                     f"{PROBE_STEPS}), not less than the real-time period of {self.period * 1e3:.3g} ms: "
                     "the plant cannot keep its rate")

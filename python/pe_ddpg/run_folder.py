@@ -20,6 +20,7 @@ from ._files import atomic_write
 from ._lock import release, try_lock
 from .checkpoint import Checkpoint, CheckpointError, CheckpointHeader, set_aside_after
 from .config import OUTPUT_SETTINGS, Config, ConfigError
+from .errors import RunError
 
 if TYPE_CHECKING:
     from .agent import Agent
@@ -128,7 +129,7 @@ def _hold_lock(folder: Path) -> IO[bytes] | None:
             return None
         if not locked:
             handle.close()
-            raise ConfigError(f"{folder} is in use: another process is writing this run")
+            raise RunError(f"{folder} is in use: another process is writing this run")
         # A holder that discards its run removes the file before letting go: a lock won on a removed file is
         # no lock on the run, so take the new file's.
         try:
@@ -241,7 +242,7 @@ class RunFolder:
         # Only the rows up to the checkpoint are read: the rest is done again, torn last line included.
         rows = _read_rows(csv_path, limit=episodes_done) if resume and csv_path.exists() else []
         if len(rows) < episodes_done:
-            raise ConfigError(f"cannot resume {path}: its newest intact checkpoint was written after episode "
+            raise RunError(f"cannot resume {path}: its newest intact checkpoint was written after episode "
                               f"{episodes_done}, but episodes.csv records only {len(rows)} episode(s); "
                               "episodes.csv was cut or replaced, so this run cannot continue")
         created = _first_missing(path)
@@ -341,7 +342,7 @@ def _read_rows(csv_path: Path, limit: int | None = None) -> list[dict[str, float
             try:
                 rows.append({key: float(value) for key, value in row.items()})
             except (TypeError, ValueError):  # a cell missing (None), one too many (key None) or not a number
-                raise ConfigError(f"{csv_path}, line {reader.line_num}: not a row of {len(reader.fieldnames or ())} "
+                raise RunError(f"{csv_path}, line {reader.line_num}: not a row of {len(reader.fieldnames or ())} "
                                   "numbers; the file was edited or damaged, so this run cannot be read") from None
     return rows
 

@@ -1,6 +1,6 @@
 """What both training loops share: the beta schedule and the per-episode statistics of episodes.csv.
 
-The single-process loop (:mod:`pe_ddpg.train`) and the distributed learner
+The single-process loop (:mod:`pe_ddpg.loop`) and the distributed learner
 (:mod:`pe_ddpg.distributed`) anneal beta over the same planned steps and write
 the same columns, so their runs read and compare alike.
 """

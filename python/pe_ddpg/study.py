@@ -25,9 +25,10 @@ from typing import Any
 
 from .checkpoint import newest_header
 from .config import Config, ConfigError
+from .errors import RunError
 from .progress import StudyProgress, progress_style
 from .run_folder import resume_refusal, saved_config
-from .train import train
+from .training import train
 
 __all__ = ["PUBLISHED_SETTINGS", "RunSpec", "StudyError", "comparison_specs", "episodes_recorded", "is_finished",
            "link_finished_runs", "run_path", "run_study", "steps_recorded", "variant_of"]
@@ -301,7 +302,7 @@ def _run_on_ray(pending: list[RunSpec], root: Path, address: str, done: dict[str
             init_ray(ray, address=address, log_to_driver=False, logging_level=logging.WARNING,
                      configure_logging=False)
         except (ConnectionError, ValueError, RuntimeError) as error:
-            raise ConfigError(f"cannot connect to the Ray cluster at {address!r}: {error}") from None
+            raise RunError(f"cannot connect to the Ray cluster at {address!r}: {error}") from None
     # One CPU each, as a local worker; retried (resuming) if its worker or node dies; spread over the nodes
     # (Ray's default fills one node first), so that a node lost takes as few runs as it can.
     task = ray.remote(num_cpus=1, max_retries=3, scheduling_strategy="SPREAD")(_run_task)

@@ -32,8 +32,8 @@ from ..agent import Agent
 from ..config import Config
 from ..envs import episode_step_limit, flat_sizes, make_env
 from ..noise import ExplorationNoise
-from ..nstep import NStepReturns, Transition
-from .shard import Chunk
+from ..nstep import NStepReturns
+from .shard import TRANSITION_FIELDS, Chunk
 
 __all__ = ["ACTOR_STREAM", "Episode", "RolloutActor", "RolloutReport", "Weights", "actor_sigma"]
 
@@ -119,7 +119,7 @@ class RolloutActor:
         """Step chunk_size times (uniformly random actions if ``random_actions``): the report and the chunk (None
         when no transition completed). Called with ``num_returns=2``."""
         weight_fetches_failed = self._refresh(weights)
-        rows: dict[str, list[Any]] = {name: [] for name in Transition._fields}
+        rows: dict[str, list[Any]] = {name: [] for name in TRANSITION_FIELDS}
         episodes = []
         for _ in range(self.config.chunk_size):
             if self.obs is None:
@@ -136,8 +136,8 @@ class RolloutActor:
             ends = bool(terminated or truncated or self.episode_steps == self.step_limit)
             for transition in self.returns.step(self.obs, action, float(reward), next_obs,
                                                 terminated=bool(terminated), episode_ends=ends):
-                for name, value in zip(rows, transition, strict=True):
-                    rows[name].append(value)
+                for name, values in rows.items():
+                    values.append(getattr(transition, name))
             self.obs = next_obs
             if ends:
                 episodes.append(Episode(self.index, self.episode_return, self.episode_steps,

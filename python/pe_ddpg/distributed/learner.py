@@ -48,10 +48,10 @@ from ray.actor import ActorHandle
 from ray.exceptions import GetTimeoutError, RayError, RayTaskError
 
 from ..agent import Agent, UpdateResult
-from ..config import ConfigError
+from ..errors import RunError
 from .rate_limiter import SampleToInsertRatio
 from .routing import RemoteCalls, TransitionLedger
-from .shard import PriorityUpdate, ReplayShard, SavedShard, ShardBatch, ShardStatus
+from .shard import TRANSITION_FIELDS, PriorityUpdate, ReplayShard, SavedShard, ShardBatch, ShardStatus, Transitions
 from .startup import StartError, Starting, wait_until_started
 
 __all__ = ["Learner", "SampledBatch", "ShardedReplay", "importance_weights", "split_positions"]
@@ -90,23 +90,14 @@ def importance_weights(priorities: np.ndarray, min_priority: float, beta: float)
 
 
 @dataclass(frozen=True)
-class SampledBatch:
+class SampledBatch(Transitions):
     """A batch drawn from several shards, in shard order; what Agent.update reads, and where each row came from."""
 
-    obs: np.ndarray
-    act: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    terminated: np.ndarray
-    steps: np.ndarray
     weights: np.ndarray
     indices: np.ndarray
     generations: np.ndarray
     parts: list[tuple[int, str, slice]]
     """(shard, its incarnation, the rows it gave) for each shard that gave rows."""
-
-    def __len__(self) -> int:
-        return len(self.reward)
 
 
 @dataclass(frozen=True)
@@ -151,7 +142,7 @@ class ShardedReplay:
         try:
             answers = wait_until_started(waiting, self.timeout if limit is None else limit)
         except StartError as failed:
-            raise ConfigError(f"{failed.name} did not start: {_reason(failed.error)}") from None
+            raise RunError(f"{failed.name} did not start: {_reason(failed.error)}") from None
         for index in range(len(self.handles)):
             status = self.status[index] = answers[f"replay shard {index}"]
             self.ledger.started(index, status.incarnation, status.restored)
@@ -212,8 +203,8 @@ class ShardedReplay:
 
         weights = (importance_weights(joined("priorities"), minimum, beta) if self.prioritized
                    else np.ones(self.batch_size, dtype=np.float32))
-        return SampledBatch(joined("obs"), joined("act"), joined("reward"), joined("next_obs"), joined("terminated"),
-                            joined("steps"), weights, joined("indices"), joined("generations"), parts)
+        return SampledBatch(**{name: joined(name) for name in TRANSITION_FIELDS}, weights=weights,
+                            indices=joined("indices"), generations=joined("generations"), parts=parts)
 
     def _answers(self, refs: dict[int, ray.ObjectRef[ShardBatch]]) -> dict[int, ShardBatch] | None:
         """Every shard's answer, or None after marking those that failed down."""

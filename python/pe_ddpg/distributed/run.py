@@ -29,8 +29,9 @@ from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 from ..agent import Agent
 from ..buffers import load_buffer, make_buffer
 from ..checkpoint import Checkpoint, CheckpointError, shard_file
-from ..config import Config, ConfigError
+from ..config import Config
 from ..envs import episode_step_limit, flat_sizes, make_env
+from ..errors import RunError
 from ..lifecycle import RunLifecycle, Snapshot
 from ..run_folder import TrainResult
 from ..stats import BetaSchedule, UpdateStats, episode_record
@@ -93,7 +94,7 @@ def _cluster(address: str | None) -> Iterator[None]:
                  logging_level=logging.WARNING, configure_logging=False)
     except (ConnectionError, ValueError, RuntimeError) as error:
         where = "start a local Ray cluster" if address is None else f"connect to the Ray cluster at {address!r}"
-        raise ConfigError(f"cannot {where}: {error}") from None
+        raise RunError(f"cannot {where}: {error}") from None
     host = ray.get_runtime_context().gcs_address.rpartition(":")[0]
     if address is None and host != "127.0.0.1":
         _log.warning("the local Ray cluster listens on %s, not only on 127.0.0.1: Ray was imported before "
@@ -204,7 +205,7 @@ class _Run:
                 raise error.as_instanceof_cause() from None  # type: ignore[no-untyped-call]
             if isinstance(error, RayActorError) and error.actor_init_failed:
                 raise error from None
-            raise ConfigError(f"{failed.name} did not start: {str(error).strip().splitlines()[0][:200]}") from None
+            raise RunError(f"{failed.name} did not start: {str(error).strip().splitlines()[0][:200]}") from None
 
     # ---------------------------------------------------------------- the run
 

@@ -18,6 +18,7 @@ transition inserted.
 
 from __future__ import annotations
 
+import dataclasses
 import uuid
 from dataclasses import dataclass
 
@@ -26,7 +27,8 @@ import numpy as np
 from ..buffers import AnyBuffer, PrioritizedReplayBuffer, RankPrioritizedReplayBuffer, ReplayBuffer, make_buffer
 from ..config import Config, ConfigError
 
-__all__ = ["Chunk", "PriorityUpdate", "ReplayShard", "SavedShard", "ShardBatch", "ShardStatus", "shard_capacity"]
+__all__ = ["TRANSITION_FIELDS", "Chunk", "PriorityUpdate", "ReplayShard", "SavedShard", "ShardBatch", "ShardStatus",
+           "Transitions", "shard_capacity"]
 
 Buffer = PrioritizedReplayBuffer | ReplayBuffer
 
@@ -44,8 +46,10 @@ def shard_capacity(config: Config, index: int) -> int:
 
 
 @dataclass(frozen=True)
-class Chunk:
-    """Transitions from one actor, with the initial priorities its critic gave them (None for DDPG)."""
+class Transitions:
+    """Transitions as arrays, one row each: the fields of :class:`pe_ddpg.nstep.Transition`, in its order, which is
+    the order of the buffers' ``add`` and ``extend``. Every chunk and batch that travels between the actors, the
+    shards and the learner carries them as these fields."""
 
     obs: np.ndarray
     act: np.ndarray
@@ -53,10 +57,23 @@ class Chunk:
     next_obs: np.ndarray
     terminated: np.ndarray
     steps: np.ndarray
-    td_errors: np.ndarray | None
 
     def __len__(self) -> int:
         return len(self.reward)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The fields' arrays, in TRANSITION_FIELDS order (the buffers' ``extend`` takes them so)."""
+        return tuple(getattr(self, name) for name in TRANSITION_FIELDS)
+
+
+TRANSITION_FIELDS = tuple(field.name for field in dataclasses.fields(Transitions))
+
+
+@dataclass(frozen=True)
+class Chunk(Transitions):
+    """Transitions from one actor, with the initial priorities its critic gave them (None for DDPG)."""
+
+    td_errors: np.ndarray | None
 
 
 @dataclass(frozen=True)
@@ -98,16 +115,10 @@ class PriorityUpdate:
 
 
 @dataclass(frozen=True)
-class ShardBatch:
+class ShardBatch(Transitions):
     """The transitions at the requested positions, with what global importance weights need."""
 
     status: ShardStatus
-    obs: np.ndarray
-    act: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    terminated: np.ndarray
-    steps: np.ndarray
     indices: np.ndarray
     generations: np.ndarray
     priorities: np.ndarray
@@ -157,8 +168,8 @@ class ReplayShard:
             priorities = self._buffer.priorities(batch.indices)
         else:
             priorities = np.ones(len(batch))
-        return ShardBatch(self.status(), batch.obs, batch.act, batch.reward, batch.next_obs, batch.terminated,
-                          batch.steps, batch.indices, batch.generations, priorities)
+        return ShardBatch(**{name: getattr(batch, name) for name in TRANSITION_FIELDS}, status=self.status(),
+                          indices=batch.indices, generations=batch.generations, priorities=priorities)
 
     def status(self) -> ShardStatus:
         size = len(self._buffer)
@@ -184,7 +195,7 @@ class ReplayShard:
         return str(ray.get_runtime_context().get_node_id())
 
     def _add(self, chunk: Chunk) -> None:
-        slots = self._buffer.extend(chunk.obs, chunk.act, chunk.reward, chunk.next_obs, chunk.terminated, chunk.steps)
+        slots = self._buffer.extend(*chunk.arrays())
         self._added += len(chunk)
         if chunk.td_errors is not None:
             self._buffer.update_priorities(slots, chunk.td_errors)

@@ -8,7 +8,7 @@ tells the two apart: a placed actor has a worker process. So the wait, up to ``s
 - says every 15 s what it waits for, each with its state (not placed, with how many CPUs the cluster has free;
   or starting on a node, for how long);
 - gives up at once for an actor no node could ever hold (the cluster has no CPU at all);
-- at the limit, raises ConfigError naming what was not placed (free CPUs, or lower actors) and what was still
+- at the limit, raises RunError naming what was not placed (free CPUs, or lower actors) and what was still
   starting (raise ``startup_timeout``), separately from ``remote_timeout``, which bounds calls once started.
 """
 
@@ -24,7 +24,7 @@ import ray
 from ray.actor import ActorHandle
 from ray.exceptions import RayError
 
-from ..config import ConfigError
+from ..errors import RunError
 
 __all__ = ["StartError", "Starting", "wait_until_started"]
 
@@ -76,10 +76,10 @@ def wait_until_started(waiting: Mapping[str, Starting], limit: float) -> dict[st
             if placed is not None:
                 placed_at.setdefault(name, now)
         if ray.cluster_resources().get("CPU", 0.0) < 1.0:
-            raise ConfigError(f"{_names(left)} cannot be placed: the Ray cluster has no CPU, and each actor and "
+            raise RunError(f"{_names(left)} cannot be placed: the Ray cluster has no CPU, and each actor and "
                               "replay shard of a run needs one to be placed")
         if now - started > limit:
-            raise ConfigError(_verdict(states, placed_at, now, limit))
+            raise RunError(_verdict(states, placed_at, now, limit))
         if now - reported >= _REPORT_EVERY:
             reported = now
             _log.warning("waiting for %d of %d to start (startup_timeout %g s): %s", len(left), len(waiting), limit,
