@@ -100,7 +100,8 @@ def test_a_real_time_run_interrupted_mid_episode_resumes_with_every_episode_once
     assert interrupted_run(config, run, "60:SIGTERM", monkeypatch) == [signal.SIGTERM]
     assert len(rows(run)) == 3
     assert read_checkpoint(latest_checkpoint(run / "checkpoints")).episodes_done == 3  # type: ignore[arg-type]
-    train(config, out=run, resume=True, progress=False)
+    resumed = train(None, out=run, resume=True, progress=False)  # the settings from the run's config.json
+    assert resumed.config == config
     table = rows(run)
     assert [row["episode"] for row in table] == ["1", "2", "3", "4", "5"]
     # Each episode's steps follow the one before's: none is recorded twice, none is missing.

@@ -11,6 +11,9 @@ period whether or not the agent has decided (pe_ddpg.realtime), and its
 updates are made by a learner thread beside the control loop rather than
 between its steps (pe_ddpg.learner); the loop is the same, the learner that
 it hands each step to differs.
+
+What happens around the loop (the run folder, the record of each episode, the evaluation and checkpoint cadence,
+the end on an interrupt) is the run's lifecycle (:mod:`pe_ddpg.lifecycle`), the same in every mode.
 """
 
 from __future__ import annotations
