@@ -280,6 +280,8 @@ class _Run:
         now = time.monotonic()
         for index, slot in enumerate(self.actors):
             for ref in [ref for ref in slot.in_flight if ref in ready]:
+                if self.life.episodes_done >= self.life.stop_at:
+                    return  # the last checkpoint is written: what came after it goes to no shard, and the books agree
                 call = slot.in_flight.pop(ref)
                 try:
                     report = ray.get(ref, timeout=self.config.remote_timeout)
