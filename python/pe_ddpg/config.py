@@ -267,6 +267,14 @@ class Config:
     """Where the learner's networks train: ``cpu``, or ``cuda`` (a CUDA build of torch and a GPU); acting always runs
     on the CPU."""
 
+    checkpoint_seconds: float | None = setting(None, OUTPUTS, check=check_positive)
+    """Seconds of wall time, > 0, after which the next episode's end also checkpoints (for long episodes or long
+    runs); None: by checkpoint_every alone."""
+
+    interrupt_grace: float = setting(20.0, OUTPUTS, check=check_non_negative)
+    """Seconds, >= 0, a run stopped by SIGINT or SIGTERM may take to finish its episode before the checkpoint; with
+    the writing, the default fits Slurm's 30 s before SIGKILL (docs/guide/lifecycle.md). 0: cut the episode at once."""
+
     checkpoint_every: int = setting(10, OUTPUTS, check=check_positive)
     """Episodes between checkpoints, >= 1; one is also written when the run ends or is stopped."""
 

@@ -35,6 +35,7 @@ from gymnasium.wrappers import TransformReward
 
 from ._core import precise_wait
 from .config import ConfigError, positive_finite
+from .errors import RunError
 from .scheduling import Scheduling
 
 __all__ = ["PROBE_STEPS", "Clock", "ManualClock", "RealTime", "Timing", "TimingSummary", "UpdateCount", "WallClock",
@@ -310,7 +311,7 @@ class RealTime(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
             # longer than a period (bench/results/realtime.md), inside the plant's 11th one.
             self.task_step_time = float(statistics.median(self._probe))
             if self.task_step_time >= self.period:
-                raise ConfigError(
+                raise RunError(
                     f"{_task_name(self.env)} takes {self.task_step_time * 1e3:.3g} ms per step (median of its first "
                     f"{PROBE_STEPS}), not less than the real-time period of {self.period * 1e3:.3g} ms: "
                     "the plant cannot keep its rate")
