@@ -12,6 +12,8 @@ import re
 from importlib.metadata import version as installed_version
 from typing import Any
 
+from sphinx.ext import napoleon
+
 project = "pe_ddpg"
 author = "the pe_ddpg authors"
 copyright = "the pe_ddpg authors"
@@ -52,5 +54,33 @@ def _absolute_values(app: Any, what: str, name: str, obj: Any, options: Any, lin
         lines[i] = "".join(part if k % 2 else _ABSOLUTE.sub(r"\\|\1\\|", part) for k, part in enumerate(parts))
 
 
+def _napoleon_but_attributes(app: Any, what: str, name: str, obj: Any, options: Any, lines: list[str]) -> None:
+    """Napoleon's Google-style sections for functions and classes, but not its reading of an attribute's or a
+    property's first line ``a: b`` as a type ``a`` and a text ``b``: ours are sentences ("The slots the transitions
+    came from, int64: pass them to ..."), which it would cut in two."""
+    if what not in {"attribute", "data", "property"}:
+        napoleon._process_docstring(app, what, name, obj, options, lines)
+
+
+# pybind11's signatures name the instance (`self: pe_ddpg._core.ReplayBuffer`) and the engine's own module; a reader
+# imports from pe_ddpg, which re-exports the engine's classes under the same names.
+_SELF = re.compile(r"^\(self(: [^,)]*)?(, )?")
+
+
+def _engine_signature(app: Any, what: str, name: str, obj: Any, options: Any, signature: str | None,
+                      return_annotation: str | None) -> tuple[str | None, str | None]:
+    def public(text: str | None) -> str | None:
+        return None if text is None else text.replace("pe_ddpg._core.", "pe_ddpg.")
+
+    if signature is not None and what in {"method", "class", "exception"}:
+        signature = _SELF.sub("(", signature)
+    return public(signature), public(return_annotation)
+
+
 def setup(app: Any) -> None:
     app.connect("autodoc-process-docstring", _absolute_values)
+    app.connect("autodoc-process-signature", _engine_signature)
+    for listener in list(app.events.listeners["autodoc-process-docstring"]):
+        if listener.handler is napoleon._process_docstring:
+            app.disconnect(listener.id)
+    app.connect("autodoc-process-docstring", _napoleon_but_attributes)

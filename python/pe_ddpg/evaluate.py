@@ -27,14 +27,18 @@ VIDEO_SUFFIXES = (".gif", ".mp4")
 
 @dataclass(frozen=True)
 class Evaluation:
+    """The returns of evaluation episodes, one per episode, of the policy without exploration noise."""
+
     returns: list[float]
 
     @property
     def mean(self) -> float:
+        """The mean return over the episodes."""
         return float(np.mean(self.returns))
 
     @property
     def std(self) -> float:
+        """The standard deviation of the returns (numpy's, over the episodes)."""
         return float(np.std(self.returns))
 
 
