@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import importlib
 import inspect
-import os
 import re
 import subprocess
 import sys
@@ -162,9 +161,8 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The site built as CI builds it (warnings are errors), into a temporary folder."""
     pytest.importorskip("sphinx", reason="the site's tools are in requirements/docs.txt")
     out = tmp_path_factory.mktemp("site")
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     done = subprocess.run([sys.executable, "-m", "sphinx", "-W", "--keep-going", "-q", "-b", "html", str(DOCS),
-                           str(out)], capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL, env=env)
+                           str(out)], capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
     assert done.returncode == 0, done.stderr[-5000:]
     return out
 
