@@ -138,7 +138,8 @@ def test_the_stub_declares_what_the_bindings_do(cls: type | None) -> None:
     stub = stub_classes()[cls.__name__ if cls else ""]
     runtime = ({name: member for name, member in vars(cls).items() if name not in ("__module__", "__doc__")
                 and not name.startswith("_pybind11") and not (cls is _core.Batch and name in ("__init__", "__repr__"))}
-               if cls else {"precise_wait": _core.precise_wait})
+               if cls else {name: member for name, member in vars(_core).items()
+                          if not name.startswith("_") and callable(member) and not isinstance(member, type)})
     inherited = {name for name in stub if cls and name not in vars(cls)}
     assert set(runtime) == set(stub) - inherited, "the stub and the bindings declare other members"
     for name, member in runtime.items():

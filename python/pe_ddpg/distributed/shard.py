@@ -66,6 +66,7 @@ class Transitions:
         return tuple(getattr(self, name) for name in TRANSITION_FIELDS)
 
 
+#: The names of :class:`Transitions`' fields, in order.
 TRANSITION_FIELDS = tuple(field.name for field in dataclasses.fields(Transitions))
 
 
