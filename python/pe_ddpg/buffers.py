@@ -208,7 +208,7 @@ def load_buffer(path: str | os.PathLike[str]) -> AnyBuffer:
     """Read a buffer file written by any buffer's save(), whichever kind it holds.
 
     Raises BufferFileError, naming the file, when it is truncated or corrupt, or when its header describes what no
-    save() writes (a capacity this machine cannot hold, nesting too deep to parse, an unknown dtype or shape).
+    save() writes (a capacity beyond the memory it is loaded on, nesting too deep to parse, an unknown dtype or shape).
     """
     buffer: AnyBuffer = _load(path, None)
     return buffer
@@ -231,7 +231,8 @@ def _load(path: str | os.PathLike[str], expected: type[Any] | None) -> Any:
         raise BufferFileError(f"{path}: {one_line(error)}") from None
     except MemoryError as error:
         # The engine checks the memory a capacity needs before it allocates any, so this is its refusal.
-        raise BufferFileError(f"{path}: describes a buffer this machine cannot hold ({one_line(error)})") from None
+        raise BufferFileError(f"{path}: describes a buffer larger than this computer can hold "
+                              f"({one_line(error)})") from None
     except RecursionError:
         raise BufferFileError(f"{path}: not a valid buffer file (its header is nested too deeply)") from None
     except (ValueError, TypeError, KeyError, IndexError, OverflowError, RuntimeError) as error:

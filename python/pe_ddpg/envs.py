@@ -79,7 +79,7 @@ def flat_sizes(env: gym.Env) -> tuple[int, int]:
 
 
 def task_sizes(config: Config) -> tuple[int, int] | None:
-    """:func:`flat_sizes` of config's task, or None where it cannot be made on this machine (an unknown id, a
+    """:func:`flat_sizes` of config's task, or None where it cannot be made in this environment (an unknown id, a
     missing extra): what a checkpoint's networks must take and give to act in the task its config names."""
     try:
         env = make_env(config)

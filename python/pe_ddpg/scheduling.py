@@ -15,7 +15,7 @@ again. A real-time learner rests for a share of its time (:func:`rt_work_share` 
 Memory is locked (``mlockall``, in the engine: Python has no call for it) where the process may lock all of it,
 so that no page the loop touches is faulted in or swapped back inside a period.
 
-Real-time priority orders the threads of this machine; it cannot give back time that the host of a virtual
+Real-time priority orders the threads of the computer it runs on; it cannot give back time that the host of a virtual
 machine takes from it (steal), which the guest's scheduler never sees. docs/guide/realtime.md has the measurements.
 
 The garbage collector is the process's, not a thread's: a collection runs in whichever thread allocated last and
