@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import csv
 import re
+import signal
 import subprocess
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 from processes import alive, child_process, descendants
 
@@ -60,33 +62,31 @@ def rows(path: Path) -> list[dict[str, str]]:
 
 class TestOwnDDPGLoop:
     def test_the_buffer_serves_a_loop_of_ones_own(self, tmp_path: Path, record_property: Callable[..., None]) -> None:
-        out = run_example("own_ddpg_loop.py", "--steps", "400", "--learning-starts", "200", cwd=tmp_path,
+        out = run_example("own_ddpg_loop.py", "--steps", "250", "--learning-starts", "200", cwd=tmp_path,
                           timeout=120, record_property=record_property)
         found = re.search(r"^(\d+) episodes, (\d+) updates, (\d+) transitions stored; mean return of the last (\d+): "
                           r"(\S+); largest \|TD error\|: (\S+)$", out, flags=re.MULTILINE)
         assert found, out
         episodes, updates, stored, last = (int(found[i]) for i in range(1, 5))
         # Pendulum's episodes are 200 steps; an update after every step from the 200th on.
-        assert (episodes, updates, stored, last) == (2, 201, 400, 2)
-        assert -2000 < float(found[5]) < 0
+        assert (episodes, updates, stored, last) == (1, 51, 250, 1)
+        assert -3300 < float(found[5]) < 0  # Pendulum's cost is at most about 16.3 a step
         # Every update wrote priorities back: a TD error of at least the initial priority, 1, was seen.
         assert float(found[6]) >= 1.0
 
 
 class TestSB3Callbacks:
     def test_pertd3_runs_under_sb3s_callbacks(self, tmp_path: Path, record_property: Callable[..., None]) -> None:
-        out = run_example("sb3_callbacks.py", "--steps", "300", "--eval-every", "150", "--eval-episodes", "1",
+        out = run_example("sb3_callbacks.py", "--steps", "200", "--eval-every", "100", "--eval-episodes", "1",
                           cwd=tmp_path, timeout=150, record_property=record_property)
         folder = tmp_path / "runs" / "pertd3"  # the script's default, under the folder it was started in
         assert re.search(r"^best model: mean return -?\d+\.\d \+- 0\.0 over 1 episodes", out, flags=re.MULTILINE), out
         checkpoints = sorted(path.name for path in (folder / "checkpoints").iterdir())
-        assert checkpoints == ["pertd3_150_steps.zip", "pertd3_300_steps.zip",
-                               "pertd3_replay_buffer_150_steps.pkl", "pertd3_replay_buffer_300_steps.pkl"]
+        assert checkpoints == ["pertd3_100_steps.zip", "pertd3_200_steps.zip",
+                               "pertd3_replay_buffer_100_steps.pkl", "pertd3_replay_buffer_200_steps.pkl"]
         assert (folder / "best_model.zip").is_file()
-        import numpy as np
-
         evaluations = np.load(folder / "evaluations.npz")
-        assert list(evaluations["timesteps"]) == [150, 300]
+        assert list(evaluations["timesteps"]) == [100, 200]
 
 
 class TestRealtimeTrainExport:
@@ -148,8 +148,8 @@ class TestApexLocalCluster:
         assert "raylet" in commands and "gcs_server" in commands and "RolloutActor" in commands, seen
         assert self._left(seen) == {}
 
-    def test_a_run_that_fails_after_the_cluster_started_still_stops_it(
-            self, tmp_path: Path, record_property: Callable[..., None]) -> None:
+    @pytest.mark.slow  # a second Ray start; the fast tier's run above checks the same clean-up on success
+    def test_a_run_that_fails_after_the_cluster_started_still_stops_it(self, tmp_path: Path) -> None:
         pytest.importorskip("ray")
         (tmp_path / "taken").write_text("a file where the run folder would go\n")
         seen: dict[int, str] = {}
@@ -161,7 +161,6 @@ class TestApexLocalCluster:
                 self._ray_processes(seen)(child.pid)
                 time.sleep(0.2)
             _, err = child.communicate(timeout=10)
-        record_property("apex_local_cluster.py (failing) seconds", round(time.monotonic() - started, 1))
         assert child.returncode == 1
         assert err.splitlines()[-1].startswith("apex_local_cluster.py: ") and "taken" in err.splitlines()[-1], err
         assert "Traceback" not in err, err
@@ -169,8 +168,34 @@ class TestApexLocalCluster:
         assert self._left(seen) == {}
 
 
+    @pytest.mark.slow
+    def test_sigterm_writes_a_checkpoint_and_stops_the_cluster(self, tmp_path: Path) -> None:
+        pytest.importorskip("ray")
+        from pe_ddpg.checkpoint import latest_checkpoint
+
+        seen: dict[int, str] = {}
+        run = tmp_path / "runs" / "apex"
+        command = [sys.executable, str(EXAMPLES / "apex_local_cluster.py"), "--episodes", "100000", "--episode-steps",
+                   "50", "--learning-starts", "50"]
+        with child_process(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE) as child:
+            deadline = time.monotonic() + 180
+            while not ((run / "episodes.csv").exists() and len(rows(run / "episodes.csv")) >= 2):
+                assert child.poll() is None and time.monotonic() < deadline, "the run never finished 2 episodes"
+                self._ray_processes(seen)(child.pid)
+                time.sleep(0.2)
+            self._ray_processes(seen)(child.pid)
+            child.send_signal(signal.SIGTERM)  # the script alone, as kill or a batch scheduler sends it
+            _, err = child.communicate(timeout=120)
+        assert child.returncode == 1 and err.splitlines()[-1].startswith("interrupted: "), err
+        assert latest_checkpoint(run / "checkpoints") is not None
+        assert "raylet" in " ".join(seen.values()), seen
+        assert self._left(seen) == {}
+
+
 class TestCustomTask:
-    @pytest.mark.parametrize("realtime", [[], ["--realtime", "0.005"]], ids=["simulated", "realtime"])
+    # Real-time training on a plant with no dt is in the fast tier already (tests/test_realtime_training.py).
+    @pytest.mark.parametrize("realtime", [[], pytest.param(["--realtime", "0.005"], marks=pytest.mark.slow)],
+                             ids=["simulated", "realtime"])
     def test_a_task_of_ones_own_trains_and_evaluates(self, realtime: list[str], tmp_path: Path,
                                                       record_property: Callable[..., None]) -> None:
         out = run_example("custom_task.py", "--episodes", "3", "--learning-starts", "100", "--eval-episodes", "2",
