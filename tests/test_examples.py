@@ -113,6 +113,7 @@ class TestRealtimeTrainExport:
         assert -17 < float(found[3]) <= 0  # Pendulum's cost per step is at most about 16.3
 
 
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads Ray's processes from /proc")
 class TestApexLocalCluster:
     @staticmethod
     def _ray_processes(seen: dict[int, str]) -> Callable[[int], None]:
