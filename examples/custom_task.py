@@ -51,7 +51,8 @@ class Heater(gym.Env[np.ndarray, np.ndarray]):
         return self._observation(), reward, False, False, {}
 
 
-# The time limit makes the episodes: pe_ddpg reads it (max_episode_steps overrides it).
+# The time limit makes the episodes: pe_ddpg reads it (max_episode_steps overrides it). The entry point names this
+# module, run as a script (__main__) or imported.
 gym.register("Heater-v0", entry_point=f"{__name__}:Heater", max_episode_steps=100)
 
 

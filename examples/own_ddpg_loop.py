@@ -23,8 +23,9 @@ parser.add_argument("--seed", type=int, default=0)
 args = parser.parse_args()
 
 env = gym.make("Pendulum-v1")
-obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]  # type: ignore[index]
-max_action = float(env.action_space.high[0])  # type: ignore[attr-defined]
+assert isinstance(env.action_space, gym.spaces.Box)  # DDPG's actor gives continuous actions
+obs_dim, act_dim = gym.spaces.flatdim(env.observation_space), gym.spaces.flatdim(env.action_space)
+max_action = float(env.action_space.high[0])
 torch.manual_seed(args.seed)
 rng = np.random.default_rng(args.seed)
 env.action_space.seed(args.seed)  # the random steps at the start, reproducible too
