@@ -7,13 +7,15 @@ One class per script: pytest-xdist's loadscope hands each class to a worker, so 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import re
 import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -26,14 +28,14 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 WITHOUT_TORCH = "import runpy, sys\nsys.modules['torch'] = None\nsys.modules['pe_ddpg'] = None\n"
 
 
-def run_example(script: str, *args: str, cwd: Path, timeout: float, blocked: str = "",
-                record_property: Callable[[str, object], None],
-                watch: Callable[[int], None] | None = None) -> str:
-    """Run examples/``script`` with ``args`` in ``cwd`` (its process group ended however the test ends) and return
-    its standard output; fail with its standard error unless it exits with 0 within ``timeout`` seconds.
+@contextlib.contextmanager
+def example(script: str, *args: str, cwd: Path, blocked: str = "",
+            watch: Callable[[int], None] | None = None) -> Iterator[subprocess.Popen[str]]:
+    """examples/``script`` started with ``args`` in ``cwd``, its output piped; its process group is ended when the
+    block ends, however it ends.
 
     blocked: Python run first, in the same process (the script then runs as __main__ after it).
-    watch: called with the script's pid every 0.2 s while it runs.
+    watch: called with the script's pid every 0.2 s from a thread, while the block runs.
     """
     path = str(EXAMPLES / script)
     if blocked:
@@ -41,13 +43,32 @@ def run_example(script: str, *args: str, cwd: Path, timeout: float, blocked: str
                                          f"runpy.run_path({path!r}, run_name='__main__')"]
     else:
         command = [sys.executable, path, *args]
-    started = time.monotonic()
     with child_process(command, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE) as child:
-        while watch is not None and child.poll() is None and time.monotonic() < started + timeout:
-            watch(child.pid)
-            time.sleep(0.2)
+        ending = threading.Event()
+        watcher = None
+        if watch is not None:
+            def watching(report: Callable[[int], None]) -> None:
+                while not ending.wait(0.2):
+                    report(child.pid)
+
+            watcher = threading.Thread(target=watching, args=(watch,), daemon=True)
+            watcher.start()
         try:
-            out, err = child.communicate(timeout=max(0.0, started + timeout - time.monotonic()))
+            yield child
+        finally:
+            ending.set()
+            if watcher is not None:
+                watcher.join()
+
+
+def run_example(script: str, *args: str, cwd: Path, timeout: float, record_property: Callable[[str, object], None],
+                blocked: str = "", watch: Callable[[int], None] | None = None) -> str:
+    """Run examples/``script`` to its end and return its standard output; fail with its standard error unless it
+    exits with 0 within ``timeout`` seconds. Its run time goes into the test's report (junit XML's properties)."""
+    started = time.monotonic()
+    with example(script, *args, cwd=cwd, blocked=blocked, watch=watch) as child:
+        try:
+            out, err = child.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
             pytest.fail(f"{script} {' '.join(args)} did not end within {timeout:g} s")
     record_property(f"{script} seconds", round(time.monotonic() - started, 1))
@@ -154,20 +175,14 @@ class TestApexLocalCluster:
         pytest.importorskip("ray")
         (tmp_path / "taken").write_text("a file where the run folder would go\n")
         seen: dict[int, str] = {}
-        path = str(EXAMPLES / "apex_local_cluster.py")
-        with child_process([sys.executable, path, "--nodes", "1", "--out", "taken"], cwd=tmp_path,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE) as child:
-            started = time.monotonic()
-            while child.poll() is None and time.monotonic() < started + 180:
-                self._ray_processes(seen)(child.pid)
-                time.sleep(0.2)
-            _, err = child.communicate(timeout=10)
+        with example("apex_local_cluster.py", "--nodes", "1", "--out", "taken", cwd=tmp_path,
+                     watch=self._ray_processes(seen)) as child:
+            _, err = child.communicate(timeout=180)
         assert child.returncode == 1
         assert err.splitlines()[-1].startswith("apex_local_cluster.py: ") and "taken" in err.splitlines()[-1], err
         assert "Traceback" not in err, err
         assert "raylet" in " ".join(seen.values()), seen  # the cluster had started
         assert self._left(seen) == {}
-
 
     @pytest.mark.slow
     def test_sigterm_writes_a_checkpoint_and_stops_the_cluster(self, tmp_path: Path) -> None:
@@ -176,15 +191,12 @@ class TestApexLocalCluster:
 
         seen: dict[int, str] = {}
         run = tmp_path / "runs" / "apex"
-        command = [sys.executable, str(EXAMPLES / "apex_local_cluster.py"), "--episodes", "100000", "--episode-steps",
-                   "50", "--learning-starts", "50"]
-        with child_process(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE) as child:
+        with example("apex_local_cluster.py", "--episodes", "100000", "--episode-steps", "50",
+                     "--learning-starts", "50", cwd=tmp_path, watch=self._ray_processes(seen)) as child:
             deadline = time.monotonic() + 180
             while not ((run / "episodes.csv").exists() and len(rows(run / "episodes.csv")) >= 2):
                 assert child.poll() is None and time.monotonic() < deadline, "the run never finished 2 episodes"
-                self._ray_processes(seen)(child.pid)
                 time.sleep(0.2)
-            self._ray_processes(seen)(child.pid)
             child.send_signal(signal.SIGTERM)  # the script alone, as kill or a batch scheduler sends it
             _, err = child.communicate(timeout=120)
         assert child.returncode == 1 and err.splitlines()[-1].startswith("interrupted: "), err
