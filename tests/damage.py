@@ -212,7 +212,7 @@ DAMAGES = [
     Damage("crafted pickle as agent.pt", _crafted_pickle,
            "agent.pt is not a checkpoint pe_ddpg wrote (it holds objects other than tensors and plain containers"),
     Damage("buffer.bin of capacity 1e15", _huge_capacity,
-           "buffer.bin: describes a buffer larger than this computer can hold (a buffer of capacity 1000000000000000",
+           "buffer.bin: describes a buffer too large for memory (a buffer of capacity 1000000000000000",
            agent=False),
     Damage("buffer header nested 100,000 deep", _deep_buffer_header,
            "buffer.bin: not a valid buffer file (its header is nested too deeply)", agent=False),

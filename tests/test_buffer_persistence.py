@@ -449,10 +449,10 @@ DEEP = b"[" * 100_000 + b"]" * 100_000
 # Headers with a valid checksum that no save() writes: each must be a BufferFileError naming the file, never a
 # MemoryError, RecursionError or another exception from deeper down.
 HOSTILE_HEADERS = [
-    ("capacity 1e15", _edited("arguments.capacity", 10**15), "describes a buffer larger than this computer can hold"),
+    ("capacity 1e15", _edited("arguments.capacity", 10**15), "describes a buffer too large for memory"),
     ("capacity past 64 bits", _edited("arguments.capacity", 10**30), "capacity is too large"),
     ("observations past 64 bits", _edited("arguments.obs_shape", [10**12, 10**12]),
-     "describes a buffer larger than this computer can hold"),
+     "describes a buffer too large for memory"),
     ("nested 100,000 deep", lambda header: DEEP, "its header is nested too deeply"),
     ("nested deep inside", lambda header: json.dumps({**header, "state": "?"}).encode().replace(b'"?"', DEEP),
      "its header is nested too deeply"),

@@ -403,8 +403,8 @@ def test_a_resume_past_a_damaged_checkpoint_goes_on_from_the_one_before(tmp_path
     result = train(config, out=tmp_path / "run", progress=False, resume=True)
     [warning] = [record.getMessage() for record in caplog.records if record.name == "pe_ddpg"
                  and record.getMessage().startswith("skipped checkpoint")]
-    assert warning.startswith("skipped checkpoint episode-000004: buffer-shard01.bin: describes a buffer larger than "
-                              "this computer can hold") and warning.endswith("; using episode-000002")
+    assert warning.startswith("skipped checkpoint episode-000004: buffer-shard01.bin: describes a buffer too large "
+                              "for memory") and warning.endswith("; using episode-000002")
     # Episodes 3 and 4 were done again from episode 2's checkpoint, and the books still balance.
     assert [int(r["episode"]) for r in rows(tmp_path / "run")] == list(range(1, 7))
     assert result.metrics["inserts"] > older.counters["inserts"]

@@ -231,8 +231,7 @@ def _load(path: str | os.PathLike[str], expected: type[Any] | None) -> Any:
         raise BufferFileError(f"{path}: {one_line(error)}") from None
     except MemoryError as error:
         # The engine checks the memory a capacity needs before it allocates any, so this is its refusal.
-        raise BufferFileError(f"{path}: describes a buffer larger than this computer can hold "
-                              f"({one_line(error)})") from None
+        raise BufferFileError(f"{path}: describes a buffer too large for memory ({one_line(error)})") from None
     except RecursionError:
         raise BufferFileError(f"{path}: not a valid buffer file (its header is nested too deeply)") from None
     except (ValueError, TypeError, KeyError, IndexError, OverflowError, RuntimeError) as error:
