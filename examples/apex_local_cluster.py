@@ -50,9 +50,6 @@ try:
         # Every actor and shard takes one of the cluster's CPUs (logical ones: a node may have more than the machine).
         cpus = -(-(args.actors + args.shards) // args.nodes)
         cluster = LocalCluster(nodes=args.nodes, cpus_per_node=cpus, connect=False)
-        # Again: the head node, started in this process, set a SIGTERM handler of Ray's, which stops the nodes
-        # and exits at once, without the run's checkpoint.
-        signal.signal(signal.SIGTERM, stop)
         config = config.replace(ray_address=cluster.address)
     result = pe_ddpg.train(config, out=args.out)
     metrics = result.metrics

@@ -32,13 +32,27 @@ ray = pytest.importorskip("ray")
 SPREAD: dict[str, Any] = {**FAST, "actors": 4, "shards": 2, "checkpoint_every": 4}
 
 
+# The SIGTERM handler in force once the module's cluster had started, and the one set before it.
+SIGTERM_AFTER_START: dict[str, Any] = {}
+
+
 @pytest.fixture(scope="module")
 def cluster() -> Iterator[LocalCluster]:
     tests = str(Path(__file__).parent)  # the workers make toy_envs' tasks
     path = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = tests if not path else f"{tests}{os.pathsep}{path}"
-    with LocalCluster(nodes=3, cpus_per_node=2) as made:
-        yield made
+    def callers_handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, callers_handler)
+    try:
+        with LocalCluster(nodes=3, cpus_per_node=2) as made:
+            SIGTERM_AFTER_START["handler"], SIGTERM_AFTER_START["callers"] = signal.getsignal(signal.SIGTERM), \
+                callers_handler
+            signal.signal(signal.SIGTERM, previous)
+            yield made
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if path is None:
         del os.environ["PYTHONPATH"]
     else:
@@ -50,6 +64,11 @@ def placement() -> dict[str, str]:
     names = ray.util.list_named_actors()
     refs = {name.rpartition("/")[2]: ray.get_actor(name).node_id.remote() for name in names}
     return dict(zip(refs, ray.get(list(refs.values()), timeout=60), strict=True))
+
+
+def test_the_cluster_keeps_the_callers_sigterm_handler(cluster: LocalCluster) -> None:
+    # Ray's head node, started in this process, would otherwise leave its own, which exits without a checkpoint.
+    assert SIGTERM_AFTER_START["handler"] is SIGTERM_AFTER_START["callers"]
 
 
 def test_runs_spread_over_the_nodes_survive_a_lost_node_and_use_one_added_back(

@@ -19,11 +19,15 @@ never removed (losing it is losing the cluster: docs/guide/distributed.md).
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from types import TracebackType
 from typing import Any
 
-from . import import_ray
+from . import import_ray, init_ray
 
 __all__ = ["LocalCluster"]
 
@@ -47,14 +51,15 @@ class LocalCluster:
         self.cpus_per_node = cpus_per_node
         self._node_options: dict[str, Any] = {"num_cpus": cpus_per_node,
                                               "object_store_memory": object_store_mib * 2 ** 20}
-        self._cluster = Cluster(initialize_head=True, head_node_args={
-            **self._node_options, "include_dashboard": False, "_system_config": _HEALTH_CHECKS})
+        with _callers_sigterm_kept():
+            self._cluster = Cluster(initialize_head=True, head_node_args={
+                **self._node_options, "include_dashboard": False, "_system_config": _HEALTH_CHECKS})
         try:
             for _ in range(nodes - 1):
                 self.add_node()
             if connect:
-                self.ray.init(address=self.address, log_to_driver=False, logging_level=logging.WARNING,
-                              configure_logging=False)
+                init_ray(self.ray, address=self.address, log_to_driver=False, logging_level=logging.WARNING,
+                         configure_logging=False)
         except BaseException:
             self.shutdown()
             raise
@@ -76,7 +81,8 @@ class LocalCluster:
 
     def add_node(self) -> Any:
         """Start one more worker node and wait until the cluster counts it; the node."""
-        node = self._cluster.add_node(wait=True, **self._node_options)
+        with _callers_sigterm_kept():
+            node = self._cluster.add_node(wait=True, **self._node_options)
         self.wait_for_nodes(len(self._cluster.worker_nodes) + 1)
         return node
 
@@ -108,3 +114,15 @@ class LocalCluster:
     def __exit__(self, kind: type[BaseException] | None, error: BaseException | None,
                  traceback: TracebackType | None) -> None:
         self.shutdown()
+
+
+@contextmanager
+def _callers_sigterm_kept() -> Iterator[None]:
+    """The caller's SIGTERM handler, put back after the block. Each node started in this process sets a handler of
+    Ray's, which stops the nodes and exits at once: a run on the cluster would end without its checkpoint."""
+    callers_handler = signal.getsignal(signal.SIGTERM)
+    try:
+        yield
+    finally:
+        if callers_handler is not None and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, callers_handler)

@@ -358,6 +358,9 @@ class _Run:
 
     def _snapshot(self, final: bool) -> Snapshot:
         if final:  # a shard killed near the end is waited for: the last checkpoint holds its own
+            # Its answers already in are booked first: a shard that took a chunk and then died lost it, and the
+            # restart counts that loss only if the chunk's acknowledgement is on the books by then.
+            self.router.settle(self.config.remote_timeout)
             with self.learner.lock:
                 self.replay.recover(self.config.remote_timeout)
         # Every insert sent has answered first, so that the shards hold exactly what the ledger counts.
