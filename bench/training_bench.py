@@ -4,7 +4,7 @@ Every contender is the thesis preset on Pendulum-v1 (400-300 networks, batch 64,
 Ornstein-Uhlenbeck noise 0.2) with one torch thread.
 
 The paired measurement, first: all contenders live in one process and take their steps in turn, one step
-each per round, in orders that give each the same places and the same predecessors (:func:`balanced_orders`;
+each per round, in orders that give each the same places and the same predecessors (:func:`round_orders`;
 for two contenders ABBA), so that whatever the machine does meanwhile falls on all of them alike. Each step
 is timed by component (act, noise, env, buffer, update, and inside pe_ddpg's update the batch's tensors, the
 forward passes, the backward passes, the optimizers and the target update). Two DDPG agents are paired as a
@@ -315,6 +315,18 @@ def balanced_orders(n: int) -> list[list[int]]:
     return rows if n % 2 == 0 else rows + [row[::-1] for row in rows]
 
 
+def round_orders(n: int, seed: int) -> Iterator[list[int]]:
+    """The order of every round: the rows of :func:`balanced_orders`, the contenders relabelled and the rows
+    shuffled afresh for each square, so that who steps first in a round, after the last of the one before, is
+    as balanced as the rest (in one fixed square each contender would always follow the same one there)."""
+    rng = np.random.default_rng(seed)
+    square = balanced_orders(n)
+    while True:
+        labels = rng.permutation(n)
+        for row in rng.permutation(len(square)):
+            yield [int(labels[place]) for place in square[row]]
+
+
 def paired(names: list[str], pairs: int, warmup: int, seed: int) -> dict[str, Any]:
     """Every contender's steps in turn, the order reversed each round; per-step seconds by component."""
     import torch
@@ -330,10 +342,10 @@ def paired(names: list[str], pairs: int, warmup: int, seed: int) -> dict[str, An
     }
     contenders = {name: makers[name]() for name in names}
     rounds: dict[str, list[float]] = {name: [] for name in names}
-    orders = balanced_orders(len(names))
+    orders = round_orders(len(names), seed)
     with pe_ddpg_update_parts():
         for round_ in range(warmup + pairs):
-            for name in (names[index] for index in orders[round_ % len(orders)]):
+            for name in (names[index] for index in next(orders)):
                 CLOCK.active = defaultdict(float)
                 contenders[name].step()
                 if round_ >= warmup:

@@ -2,7 +2,7 @@
 
 Agents of the thesis preset's shapes (Pendulum-v1's sizes, 400-300 networks, batch 64), one per contender, all
 made from the same seed, update from the same prioritized batches in turn, in balanced orders
-(training_bench.balanced_orders). The contenders are the plain update of tests/reference_update.py, a second
+(training_bench.round_orders). The contenders are the plain update of tests/reference_update.py, a second
 copy of it (the control: its ratio is the benchmark's noise), the plain update with each of the package's
 changes switched on alone, and Agent.update, which has all of them. ``--compile`` adds torch.compile of the
 plain update. Every contender's parameters are compared bit for bit with the plain update's at the end.
@@ -26,7 +26,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 from reference_update import ReferenceUpdate  # noqa: E402
-from training_bench import balanced_orders, paired_ratio  # noqa: E402
+from training_bench import paired_ratio, round_orders  # noqa: E402
 
 SWITCHES = {"fused Adam on cached lists": {"fused_adam": True},
             "one-step discounts": {"one_step_discounts": True},
@@ -73,11 +73,11 @@ def main() -> None:
         agents["torch.compile(plain)"] = agent()
         updates["torch.compile(plain)"] = torch.compile(ReferenceUpdate(agents["torch.compile(plain)"]))
     names = list(updates)
-    orders = balanced_orders(len(names))
+    orders = round_orders(len(names), 0)
     seconds: dict[str, list[float]] = {name: [] for name in names}
     for round_ in range(options.warmup + options.updates):
         batch = batches[round_ % len(batches)]
-        for index in orders[round_ % len(orders)]:
+        for index in next(orders):
             name = names[index]
             begun = time.perf_counter()
             updates[name](batch)

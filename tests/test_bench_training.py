@@ -9,6 +9,7 @@ orders of the paired rounds are balanced.
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import json
 import math
 import subprocess
@@ -21,7 +22,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "bench" / "training_bench.py"
 sys.path.insert(0, str(ROOT / "bench"))
-from training_bench import Floor, balanced_orders  # noqa: E402
+from training_bench import Floor, balanced_orders, round_orders  # noqa: E402
 
 HAS_SB3 = importlib.util.find_spec("stable_baselines3") is not None
 
@@ -67,6 +68,22 @@ def test_paired_orders_give_every_contender_each_place_and_each_predecessor_alik
     follows = [(order[i], order[i + 1]) for order in orders for i in range(n - 1)]
     counts = {pair: follows.count(pair) for pair in follows}
     assert len(counts) == n * (n - 1) and len(set(counts.values())) == 1
+
+
+def test_round_orders_keep_each_square_balanced_and_vary_who_starts_after_whom() -> None:
+    n, squares = 6, 200
+    orders = round_orders(n, seed=3)
+    rounds = [next(orders) for _ in range(n * squares)]
+    for start in range(0, len(rounds), n):  # each square: every contender once in every place
+        square = rounds[start:start + n]
+        assert all(sorted(order[place] for order in square) == list(range(n)) for place in range(n))
+    # Across rounds, the first of one after the last of the one before: in one fixed square that is always the
+    # same contender; here every contender follows every other there, and none much more often than the rest.
+    boundaries = [(before[-1], after[0]) for before, after in itertools.pairwise(rounds)]
+    for contender in range(n):
+        predecessors = [last for last, first in boundaries if first == contender]
+        counts = [predecessors.count(other) for other in range(n)]
+        assert min(counts) > 0.5 * len(predecessors) / n and max(counts) < 1.5 * len(predecessors) / n
 
 
 def test_the_floor_is_the_updates_27_matrix_products() -> None:
