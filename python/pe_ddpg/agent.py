@@ -31,7 +31,7 @@ import inspect
 import io
 import os
 import sys
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Protocol, get_args
@@ -144,9 +144,6 @@ class Agent:
         self.critic_optimizer = torch.optim.Adam(critic_parameters, lr=critic_lr,
                                                  weight_decay=critic_weight_decay, fused=True)
         self._actor_parameters: list[torch.Tensor] = list(self.actor.parameters())
-        self._critic_parameters: list[torch.Tensor] = critic_parameters
-        self._actor_step = _FusedAdamStep(self.actor_optimizer)
-        self._critic_step = _FusedAdamStep(self.critic_optimizer)
         self._online: list[torch.Tensor] = [*self.actor.parameters(), *critic_parameters]
         self._targets: list[torch.Tensor] = [
             *self.actor_target.parameters(), *self.critic_target.parameters(),
@@ -196,8 +193,9 @@ class Agent:
         """
         tensors = _tensors(batch, self.device, self.gamma)
         critic_loss, td_errors = self._critic_loss(*tensors)
-        # Gradients straight to the optimizer's kernel: no .grad to clear and fill, the same sums.
-        self._critic_step(torch.autograd.grad(critic_loss, self._critic_parameters))
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()  # type: ignore[no-untyped-call]
+        self.critic_optimizer.step()
         self.updates += 1
         if self.updates % self.policy_delay:
             return UpdateResult(td_errors.detach().cpu().numpy(), critic_loss.item(), None)
@@ -205,7 +203,10 @@ class Agent:
         obs = tensors[0]
         actor_loss = -self.critic(obs, self.actor(obs)).mean()
         # Gradients for the actor only: the critic's own would be thrown away.
-        self._actor_step(torch.autograd.grad(actor_loss, self._actor_parameters))
+        gradients = torch.autograd.grad(actor_loss, self._actor_parameters)
+        for parameter, gradient in zip(self._actor_parameters, gradients, strict=True):
+            parameter.grad = gradient
+        self.actor_optimizer.step()
 
         with torch.no_grad():
             torch._foreach_lerp_(self._targets, self._online, self.tau)
@@ -276,9 +277,6 @@ class Agent:
                              f"this one {'two' if mine.get('twin_critics') else 'one'}")
         for name in self._module_names():
             getattr(self, name).load_state_dict(state[name])
-        # The optimizers now hold new state tensors: the kernels' lists are rebuilt at the next step.
-        self._actor_step.forget()
-        self._critic_step.forget()
         self.updates = int(state.get("updates", 0))
 
     def _module_names(self) -> tuple[str, ...]:
@@ -322,8 +320,6 @@ def discounts(gamma: float, steps: np.ndarray) -> np.ndarray:
     """gamma ** k for each step count k, float32, each rounded once from Python's double: a one-step batch gets
     float32(gamma), the very factor ``gamma * tensor`` multiplies by, so its targets are those of the one-step
     formula bit for bit."""
-    if len(steps) and (steps == 1).all():  # one-step transitions, every batch but n-step returns': no sort
-        return np.full(len(steps), gamma, dtype=np.float32)
     counts, where = np.unique(steps, return_inverse=True)
     factors: np.ndarray = np.array([gamma ** int(k) for k in counts], dtype=np.float32)[where.reshape(-1)]
     return factors
@@ -332,11 +328,9 @@ def discounts(gamma: float, steps: np.ndarray) -> np.ndarray:
 def _tensors(batch: BatchLike, device: torch.device, gamma: float) -> tuple[torch.Tensor, ...]:
     """The batch's arrays as tensors on ``device`` (on the CPU sharing their memory): obs, act, reward, next_obs,
     terminated, the bootstrap's discount gamma ** steps, weights."""
-    arrays = (batch.obs, batch.act, batch.reward, batch.next_obs, batch.terminated, discounts(gamma, batch.steps),
-              batch.weights)
-    if device.type == "cpu":  # .to(cpu) returns the same tensor, after a dispatch per array
-        return tuple(torch.from_numpy(array) for array in arrays)
-    return tuple(torch.from_numpy(array).to(device) for array in arrays)
+    return tuple(torch.from_numpy(array).to(device) for array in
+                 (batch.obs, batch.act, batch.reward, batch.next_obs, batch.terminated,
+                  discounts(gamma, batch.steps), batch.weights))
 
 
 def _as_tuple(value: Any) -> tuple[Any, ...]:
@@ -348,50 +342,6 @@ HYPERPARAMETERS = tuple(name for name, parameter in inspect.signature(Agent.__in
                         if parameter.kind is inspect.Parameter.KEYWORD_ONLY)
 """The agent's hyperparameters: the keyword parameters of :class:`Agent`, in order (its state records all but
 ``device``, where it trains, which a checkpoint does not fix)."""
-
-
-class _FusedAdamStep:
-    """An Adam optimizer (fused=True) stepped by calling its kernel directly on lists made once.
-
-    ``optimizer.step()`` regroups its tensors by device and type and reads its settings on every call, in Python
-    that costs more than the kernel for networks of this size; the kernel and its arguments are the ones it calls,
-    so the parameters come out bit for bit the same. The optimizer stays the owner of the state (its state_dict
-    is what checkpoints save): its first step is its own, which makes that state, and :meth:`forget` drops the
-    lists after the state is replaced.
-    """
-
-    def __init__(self, optimizer: torch.optim.Adam) -> None:
-        (group,) = optimizer.param_groups
-        if not group["fused"] or group["amsgrad"] or group["maximize"] or group["decoupled_weight_decay"]:
-            raise ValueError("_FusedAdamStep takes a fused Adam without amsgrad, maximize or decoupled decay")
-        self.optimizer = optimizer
-        self._lists: tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]] | None
-        self._lists = None
-
-    def __call__(self, gradients: Sequence[torch.Tensor]) -> None:
-        """One Adam step of the optimizer's parameters with ``gradients`` (in the parameters' order)."""
-        (group,) = self.optimizer.param_groups
-        parameters: list[torch.Tensor] = group["params"]
-        if self._lists is None:
-            for parameter, gradient in zip(parameters, gradients, strict=True):
-                parameter.grad = gradient
-            self.optimizer.step()
-            for parameter in parameters:
-                parameter.grad = None
-            states = [self.optimizer.state[parameter] for parameter in parameters]
-            self._lists = (parameters, [state["exp_avg"] for state in states],
-                           [state["exp_avg_sq"] for state in states], [state["step"] for state in states])
-            return
-        parameters, exp_avgs, exp_avg_sqs, steps = self._lists
-        beta1, beta2 = group["betas"]
-        torch._foreach_add_(steps, 1)
-        torch._fused_adam_(parameters, list(gradients), exp_avgs, exp_avg_sqs, [], steps, amsgrad=False,
-                           lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
-                           eps=group["eps"], maximize=False, grad_scale=None, found_inf=None)
-
-    def forget(self) -> None:
-        """Drop the lists: the optimizer's state was replaced (load_state_dict)."""
-        self._lists = None
 
 
 def _frozen_copy(network: torch.nn.Module) -> torch.nn.Module:
