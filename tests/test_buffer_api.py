@@ -76,12 +76,13 @@ def test_the_buffers_and_the_replay_shards_import_without_torch():
     # A fresh interpreter: this one has imported torch already.
     code = ("import sys; from pe_ddpg import PrioritizedReplayBuffer, Config; import pe_ddpg.distributed.shard; "
             "PrioritizedReplayBuffer(8, 3, 1); print(sorted(m for m in ('torch', 'gymnasium') if m in sys.modules))")
-    found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=600)
     assert found.stdout.strip() == "[]", found.stdout
-    # The functions' modules imported first leave the functions exported: no module shares a public name.
+    # The functions' modules imported first leave the functions exported: no module shares a public name. (The
+    # timeouts are for a hang: under the sanitizer lane's instrumented build, importing torch alone can take minutes.)
     code = ("import types, pe_ddpg.training, pe_ddpg.evaluation; from pe_ddpg import train, evaluate; "
             "print([isinstance(f, types.FunctionType) for f in (train, evaluate, pe_ddpg.train)])")
-    found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=600)
     assert found.stdout.strip() == "[True, True, True]", found.stdout
 
 
